@@ -25,10 +25,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
+
+from machine_info import describe, machine
 
 
 def _time(fn, args, repeats: int, budget_s: float) -> tuple[float, float, int, object]:
@@ -58,14 +59,6 @@ def _fit_exponent(ns: list[int], ms: list[float]) -> float | None:
         return None
     x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
     return float(np.polyfit(x, y, 1)[0])
-
-
-def machine() -> dict:
-    import jax
-
-    return {"processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-            "jax_backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
-            "jax": jax.__version__, "python": platform.python_version()}
 
 
 def run(presets: list[str], agents: list[int], batch: int, repeats: int, full_budget: float,
@@ -143,8 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     log = (lambda *_: None) if a.json else print
     if not a.json:
         m = machine()
-        print(f"machine: {m['processor']}, {m['cpu_count']} CPUs, jax {m['jax']} "
-              f"backend={m['jax_backend']} ({m['device']}); batch B={a.batch}, "
+        print(f"machine: {describe(m)}; batch B={a.batch}, "
               f"median of <= {a.repeats} repeats, warm-up excluded")
     report = run(presets, agents, a.batch, a.repeats, a.full_budget, log)
     if a.json:

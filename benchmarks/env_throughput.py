@@ -26,24 +26,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
-import platform
 import statistics
 import sys
 import time
+
+from machine_info import describe, machine
 
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 DEFAULT_MAPS = REPO.parent / "shared" / "maps" / "warehouse" / "maps.yaml"
-
-
-def machine() -> str:
-    import jax
-
-    return f"{platform.machine()} {platform.processor() or platform.platform()}, {os.cpu_count()} cores, jax {jax.__version__} {jax.default_backend()}"
 
 
 def ours(grid_map, n: int, batch: int, steps: int, repeats: int) -> dict:
@@ -208,7 +202,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"machine: {result['machine']}")
+    print(f"machine: {describe(result['machine'])}")
     print(f"map: {result['map']}, random actions, soft collisions, observations off")
     print(f"{'agents':>6} {'ours agent-steps/s':>20} {'B':>5} {'pogema agent-steps/s':>22} {'ratio':>8}")
     for r in result["rows"]:

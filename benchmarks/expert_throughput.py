@@ -31,29 +31,16 @@ import argparse
 import json
 import os
 import pathlib
-import platform
 import sys
 import time
+
+from machine_info import describe, machine
 
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))  # the numpy reference lives beside the tests that pin it
-
-
-def machine() -> dict:
-    import jax
-
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
-        "load_average": [round(x, 2) for x in os.getloadavg()],
-    }
 
 
 def ours(env, batch: int, steps: int, repeats: int, seed: int, samples: int = 16) -> dict:
@@ -189,8 +176,7 @@ def main(argv=None) -> int:
         print(json.dumps(result))
         return 0
     m = result["machine"]
-    print(f"machine: {m['processor']}, {m['cpu_count']} cpus, {m['platform']}, jax {m['jax']} backend {m['backend']}, "
-          f"load average {m['load_average'][0]} -> {m['load_average_end'][0]}")
+    print(f"machine: {describe(m)} -> {m['load_average_end']}")
     print(f"setting: {result['setting']}; ours B={args.batch} envs x {args.steps} steps, best of {args.repeats}")
     print(_HEADER)
     for row in result["rows"]:

@@ -25,24 +25,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
-import platform
 import sys
 import time
+
+from machine_info import describe, machine
 
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 MAZES = REPO.parent / "shared" / "maps" / "mazes"
-
-
-def machine() -> str:
-    import jax
-
-    return (f"{platform.machine()}, {os.cpu_count()} cpus, {platform.platform()}, jax {jax.__version__} "
-            f"backend {jax.default_backend()}, load average {os.getloadavg()[0]:.2f}")
 
 
 def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, seed: int = 0) -> dict:
@@ -119,7 +112,7 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"machine: {result['machine']}")
+    print(f"machine: {describe(result['machine'])}")
     print(f"POGEMA mazes, {len(names)} maps, scenario seed 0, 128 steps, collision pogema_soft, policy PIBT")
     rows = result["rows"]
     one_shot = [r for r in rows if r["task"] == "mapf"]
