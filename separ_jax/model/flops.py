@@ -107,3 +107,55 @@ def param_counts(params) -> dict[str, int]:
     out = {part: count(tree[part]) for part in ("features", "encoder", "decoder")}
     out["total"] = sum(out.values())
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingFlops:
+    """FLOPs of one training iteration per agent-step of its rollout (see
+    :func:`training_flops_per_agent_step`)."""
+
+    rollout: int  # acting: features + encoder + cached decoding, plus the bootstrap encodes
+    update: int  # epochs x (forward + backward) of the sequence passes
+    expert_rollout: int  # the expert-driven stream's features (0 unless it is used)
+
+    @property
+    def total(self) -> int:
+        return self.rollout + self.update + self.expert_rollout
+
+
+BACKWARD_FACTOR = 2
+"""A backward pass costs twice its forward pass (gradients w.r.t. inputs and weights: the usual
+convention for matmul-dominated networks)."""
+
+
+def training_flops_per_agent_step(cfg: ModelConfig, n_agents: int, rollout_steps: int, epochs: int,
+                                  expert_stream: bool = False) -> TrainingFlops:
+    """Executed FLOPs of one training iteration of :mod:`separ_jax.train`, per agent-step.
+
+    Counts what the iteration runs, with the conventions of :func:`flops_per_agent_step`:
+
+    * rollout, per agent-step: features + encoder + the cached decoder as executed (N masked
+      cache slots), plus the encoder pass that bootstraps the last value, once per
+      ``rollout_steps`` steps (time-limit bootstraps, run only on truncation steps, are left
+      out);
+    * update: every epoch runs each transition once through features + encoder and two
+      teacher-forced decoder passes (the executed actions and the expert labels), each
+      executed over all N positions (the causal mask does not skip work); forward + backward
+      = ``1 + BACKWARD_FACTOR`` forwards;
+    * ``expert_stream``: the expert-driven rollout (features only; PIBT itself has no matmuls)
+      and its own sequence pass (features + encoder + one decoder) in every epoch.
+
+    Args:
+      cfg: the model; n_agents: N; rollout_steps: T; epochs: PPO epochs.
+    Returns:
+      :class:`TrainingFlops` (divide the per-iteration total by ``T·B·N`` to get these).
+    """
+    base = flops_per_agent_step(cfg, n_agents)
+    dec_full = _decoder(cfg, n_agents)
+    per_pass = 1 + BACKWARD_FACTOR
+    rollout = base.features + base.encoder + base.decoder_cached_executed + (base.features + base.encoder) / rollout_steps
+    update = epochs * per_pass * (base.features + base.encoder + 2 * dec_full)
+    expert = 0
+    if expert_stream:
+        expert = base.features + epochs * per_pass * (base.features + base.encoder + dec_full)
+    return TrainingFlops(rollout=int(rollout), update=int(update), expert_rollout=int(expert))
