@@ -32,9 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = parser.parse_args(argv)
         if getattr(args, "run", None) is None:
-            # The bare command runs the main job: the environment demo (the training demo takes
-            # its place once `separ train`'s CPU demo learns within its time budget).
-            args = parser.parse_args(["demo"])
+            # The bare command runs the main job: the CPU training demo (`separ train`).
+            args = parser.parse_args(["train"])
     except SystemExit as e:  # --help (0) or a usage error (2, already printed as one line)
         return int(e.code or 0)
     try:

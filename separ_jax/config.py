@@ -34,7 +34,7 @@ class EnvSettings:
       fov: observation side m (odd).
     """
 
-    map: str = "warehouse_tiny"
+    map: str = "warehouse_small"
     agents: int = 8
     task: str = "mapd"
     episode_steps: int = 128
@@ -107,13 +107,13 @@ class TrainConfig:
     """
 
     seed: int = 0
-    iterations: int = 60
+    iterations: int = 120
     chunk: int = 5
     num_envs: int = 8
     rollout_steps: int = 32
-    model: str = "small"
+    model: str = "tiny"
     checkpoint_every: int = 10
-    eval_episodes: int = 4
+    eval_episodes: int = 16
     env: EnvSettings = EnvSettings()
     ppo: PPOSettings = PPOSettings()
     loss: LossSettings = LossSettings()
@@ -135,10 +135,11 @@ NON_NEGATIVE = {"eval_episodes", "ppo.max_grad_norm", "ppo.clip", "ppo.value_coe
 UNIT = {"ppo.gamma", "ppo.gae_lambda", "env.reward_alpha"}
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The CPU demo: tiny-warehouse MAPD, 8 agents, mixed RL + BC; minutes on a laptop.
+    # The CPU demo (the defaults): MAPD with 8 agents on warehouse_small, tiny model, mixed RL + BC;
+    # about 4.5 minutes on a 2-core CPU, greedy policy ~80% of the PIBT expert (benchmarks/learning.py).
     "demo": {},
     # A couple of iterations of everything, for checks (< 2 minutes).
-    "smoke": {"iterations": 2, "chunk": 1, "num_envs": 2, "rollout_steps": 8, "model": "tiny",
+    "smoke": {"env.map": "warehouse_tiny", "iterations": 2, "chunk": 1, "num_envs": 2, "rollout_steps": 8, "model": "tiny",
               "checkpoint_every": 1, "eval_episodes": 1, "env.episode_steps": 16, "env.agents": 4,
               "ppo.epochs": 1, "ppo.minibatches": 1},
     "bc_only": {"loss.rl_weight": 0.0, "loss.bc_weight": 1.0, "loss.bc_weight_final": 1.0},

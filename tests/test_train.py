@@ -174,3 +174,34 @@ def test_decoding_orders_are_permutations_and_priority_is_the_experts():
     np.testing.assert_array_equal(decoding_order("index", None, env.params, states, experts)[0], np.arange(5))
     expected = jax.vmap(pibt.priority_order, in_axes=(None, 0, 0))(env.params, states, experts)
     np.testing.assert_array_equal(decoding_order("priority", None, env.params, states, experts), expected)
+
+
+def test_training_flops_agree_with_xla_cost_analysis():
+    """The analytic update count (per agent-step, per epoch) against XLA's count of one loss
+    gradient on a one-step rollout (XLA counts a loop body once, so T = 1 keeps it exact).
+    XLA skips zero-padding taps and adds elementwise work: within [0.6, 1.5]."""
+    from separ_jax.model import make_config
+    from separ_jax.model.flops import training_flops_per_agent_step
+
+    config = smoke("rollout_steps=1", "num_envs=2", "ppo.minibatches=1")
+    trainer = trainer_for(config)
+    runner = trainer.init(jax.random.PRNGKey(0))
+    _, traj = trainer._rollout(runner.params, runner.policy, runner.key, "policy")
+    b, n = config.num_envs, config.env.agents
+    batch = (traj, runner.policy.carry, np.ones((1, b), np.float32), np.zeros((1, b, n), np.float32), None)
+    grad = jax.value_and_grad(trainer._loss, has_aux=True)
+    cost = jax.jit(grad).lower(runner.params, batch, 1.0).compile().cost_analysis()
+    xla = (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"] / (b * n)
+    ours = training_flops_per_agent_step(make_config(config.model, fov=config.env.fov), n, 1, epochs=1)
+    assert 0.6 <= xla / ours.update <= 1.5, (xla, ours.update)
+    twice = training_flops_per_agent_step(make_config(config.model, fov=config.env.fov), n, 1, epochs=2)
+    assert twice.update == 2 * ours.update and twice.rollout == ours.rollout
+
+
+def test_bare_separ_runs_the_training_demo(monkeypatch):
+    from separ_jax.commands import train as train_command
+
+    seen = []
+    monkeypatch.setattr(train_command, "run", lambda args: seen.append(args) or 0)
+    assert main([]) == 0
+    assert len(seen) == 1 and seen[0].preset == "demo" and seen[0].out is None and not seen[0].set

@@ -1,7 +1,9 @@
 """``separ train``: train a SePar policy (PPO + behaviour cloning) into a run directory.
 
-With no arguments it runs the CPU demo (preset ``demo``: a tiny warehouse, 8 agents, MAPD,
-mixed RL + BC) into ``runs/demo-<time>``. The config is a preset, then an optional TOML file,
+With no arguments (and as the bare ``separ``) it runs the CPU demo (preset ``demo``: MAPD with
+8 agents on ``warehouse_small``, the tiny model, mixed RL + BC, 120 iterations; about 5 minutes on
+a 2-core CPU) into ``runs/demo-<time>`` and ends with the greedy policy against the PIBT expert
+on the same instances. The config is a preset, then an optional TOML file,
 then ``--set key=value`` overrides with dotted keys (``--set ppo.lr=3e-4 --set env.agents=16``);
 ``separ train --print-config`` shows every key. ``--resume`` continues the run in ``--out``
 from its last checkpoint with the run's own config (``--set iterations=N`` may extend it).

@@ -1,0 +1,202 @@
+"""Learning, measured: the demo's greedy policy against the PIBT expert, for mixed RL + BC,
+BC-only and RL-only.
+
+Each variant trains the default demo config (``separ train``'s preset ``demo``; ``--set`` changes
+any key for all variants) with the same seed; the variants differ only in the loss weights:
+
+  mixed    the demo as it is (PPO + behaviour cloning on the states the policy visits)
+  bc_only  ``loss.rl_weight=0``   (the preset ``bc_only``)
+  rl_only  ``loss.bc_weight=0``   (the preset ``rl_only``; the paper's "RL without IL")
+
+Training runs through the same jitted chunk the CLI runs (``Trainer.run_chunk``, ``chunk``
+iterations per call). Every ``--eval-every`` iterations (rounded up to whole chunks) the current
+parameters act *greedily* for one episode in ``--eval-episodes`` environments; the baseline,
+measured in the same run, is the PIBT expert on the very same instances (same starts, same order
+streams: ``separ_jax.evaluate``). The figure is greedy MAPD throughput (goals per step, pickups
+and drop-offs) / the expert's. The training clock excludes the evaluations; it includes the
+compile of the chunk, as a user's run does.
+
+Outputs: a table per variant, the learning curves as a PNG (``--plot``; fraction of the expert
+against training seconds, the 60% goal dashed), and ``--json`` for one JSON object.
+
+    python benchmarks/learning.py [--variants mixed,bc_only,rl_only] [--eval-every 10]
+        [--eval-episodes 32] [--set key=value ...] [--plot benchmarks/learning_curve.png] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import time
+
+from machine_info import describe, machine
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+VARIANTS = {"mixed": [], "bc_only": ["loss.rl_weight=0", "loss.bc_weight=1", "loss.bc_weight_final=1"],
+            "rl_only": ["loss.rl_weight=1", "loss.bc_weight=0", "loss.bc_weight_final=0"]}
+COLOURS = {"mixed": (31, 119, 180), "bc_only": (44, 160, 44), "rl_only": (214, 39, 40)}
+
+
+def make_evaluator(config, episodes: int, seed: int):
+    """``(greedy(params) -> throughput, expert throughput, instances)`` on fixed instances."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from env.environment import Environment
+    from env.maps import load_map
+    from separ_jax.evaluate import expert_rollout, policy_rollout
+    from separ_jax.train import env_config_of
+
+    env = Environment(load_map(config.env.map), env_config_of(config))
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    greedy = policy_rollout(config, env, True, episodes)
+    expert = jax.device_get(expert_rollout(env, episodes)(env.params, keys))
+    expert_tp = float(np.mean(expert["throughput"]))
+
+    def evaluate(params) -> dict:
+        m = jax.device_get(greedy(params, env.params, keys))
+        return {k: float(np.mean(v)) for k, v in m.items()}
+
+    instances = dataclasses.asdict(env.config) | {"map": config.env.map, "episodes": episodes, "seed": seed}
+    return evaluate, expert_tp, instances
+
+
+def train_variant(name: str, overrides: list[str], eval_every: int, episodes: int, log=print) -> dict:
+    import jax
+
+    from separ_jax.config import resolve_config
+    from separ_jax.train import Trainer
+
+    config = resolve_config("demo", None, [*VARIANTS[name], *overrides])
+    trainer = Trainer(config)
+    evaluate, expert_tp, instances = make_evaluator(config, episodes, seed=config.seed + 1)
+    runner = trainer.init(jax.random.PRNGKey(config.seed))
+
+    def point(iteration: int, seconds: float, metrics: dict) -> dict:
+        g = evaluate(runner.params)
+        row = {"iteration": iteration, "train_seconds": round(seconds, 1), "greedy_throughput": g["throughput"],
+               "greedy_collisions": g["collisions"], "fraction_of_expert": g["throughput"] / expert_tp}
+        row.update({k: metrics[k] for k in ("expert_agreement", "bc_loss", "reward", "throughput") if k in metrics})
+        log(f"  {name:8s} it {iteration:4d}  {seconds:6.0f} s  greedy {g['throughput']:.3f} goals/step = "
+            f"{100 * row['fraction_of_expert']:5.1f}% of expert  agree {metrics.get('expert_agreement', float('nan')):.2f}")
+        return row
+
+    curve = [point(0, 0.0, {})]
+    done, seconds, next_eval = 0, 0.0, eval_every
+    while done < config.iterations:
+        length = min(config.chunk, config.iterations - done)
+        t0 = time.perf_counter()
+        runner, metrics = jax.block_until_ready(trainer.run_chunk(runner, length))
+        seconds += time.perf_counter() - t0
+        done += length
+        if bool(runner.nonfinite):
+            log(f"  {name}: non-finite loss at iteration <= {done}; stopped")
+            break
+        if done >= next_eval or done >= config.iterations:
+            last = {k: float(v[-1]) for k, v in jax.device_get(metrics).items()}
+            curve.append(point(done, seconds, last))
+            next_eval = (done // eval_every + 1) * eval_every
+    final = curve[-1]
+    return {"variant": name, "overrides": [*VARIANTS[name], *overrides], "iterations": done,
+            "train_seconds": round(seconds, 1), "expert_throughput": expert_tp,
+            "final_fraction_of_expert": final["fraction_of_expert"],
+            "best_fraction_of_expert": max(p["fraction_of_expert"] for p in curve),
+            "instances": instances, "curve": curve}
+
+
+def plot(results: list[dict], path: str, goal: float = 0.6) -> None:
+    """Fraction of the expert against training seconds, one line per variant (pillow)."""
+    from PIL import Image, ImageDraw
+
+    w, h, left, right, top, bottom = 720, 440, 70, 150, 30, 55
+    img = Image.new("RGB", (w, h), "white")
+    d = ImageDraw.Draw(img)
+    x_max = max(max(p["train_seconds"] for p in r["curve"]) for r in results) or 1.0
+    y_max = max(1.0, max(max(p["fraction_of_expert"] for p in r["curve"]) for r in results))
+    px = lambda x: left + (w - left - right) * x / x_max
+    py = lambda y: h - bottom - (h - top - bottom) * y / y_max
+    d.rectangle([left, top, w - right, h - bottom], outline="black")
+    for i in range(0, 6):
+        y = y_max * i / 5
+        d.line([left - 4, py(y), left, py(y)], fill="black")
+        d.text((left - 40, py(y) - 6), f"{100 * y:.0f}%", fill="black")
+    step = next(s for s in (10, 20, 30, 60, 120, 300, 600, 1800, 3600, float("inf")) if x_max / s <= 8)
+    x = 0.0
+    while step != float("inf") and x <= x_max:
+        d.line([px(x), h - bottom, px(x), h - bottom + 4], fill="black")
+        d.text((px(x) - 10, h - bottom + 8), f"{x:.0f}", fill="black")
+        x += step
+    for x in range(int(px(0)), int(px(x_max)), 12):  # the goal, dashed
+        d.line([x, py(goal), min(x + 6, px(x_max)), py(goal)], fill=(120, 120, 120))
+    d.text((w - right + 8, py(goal) - 6), f"goal {100 * goal:.0f}%", fill=(90, 90, 90))
+    d.text((left + 150, h - 22), "training seconds (compile included, evaluation excluded)", fill="black")
+    inst = results[0]["instances"]
+    d.text((8, 8), f"greedy MAPD throughput / PIBT expert's on the same instances: {inst['map']}, "
+                   f"{inst['num_agents']} agents, {inst['episodes']} episodes x {inst['max_steps']} steps", fill="black")
+    for k, r in enumerate(results):
+        colour = COLOURS.get(r["variant"], (0, 0, 0))
+        pts = [(px(p["train_seconds"]), py(p["fraction_of_expert"])) for p in r["curve"]]
+        d.line(pts, fill=colour, width=2)
+        for x, y in pts:
+            d.ellipse([x - 2, y - 2, x + 2, y + 2], fill=colour)
+        d.line([w - right + 8, top + 20 + 18 * k, w - right + 28, top + 20 + 18 * k], fill=colour, width=2)
+        d.text((w - right + 32, top + 14 + 18 * k), r["variant"], fill="black")
+    tmp = f"{path}.tmp{os.getpid()}.png"
+    img.save(tmp)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--variants", default="mixed,bc_only,rl_only")
+    parser.add_argument("--eval-every", type=int, default=10, help="iterations between evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=32)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--plot", default=str(REPO / "benchmarks" / "learning_curve.png"), help="PNG path ('' for none)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown or not names:
+        print(f"learning: error: --variants: unknown {unknown} (choose from {', '.join(VARIANTS)})", file=sys.stderr)
+        return 2
+    if args.eval_every < 1 or args.eval_episodes < 1:
+        print("learning: error: --eval-every and --eval-episodes must be positive", file=sys.stderr)
+        return 2
+    from env.errors import InputError
+
+    log = (lambda *a, **k: print(*a, **k, file=sys.stderr)) if args.json else print
+    try:
+        results = [train_variant(v, args.set, args.eval_every, args.eval_episodes, log) for v in names]
+    except InputError as e:
+        print(f"learning: error: {e}", file=sys.stderr)
+        return 2
+    if args.plot:
+        plot(results, args.plot)
+    report = {"machine": machine(), "results": results, "plot": args.plot or None}
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    m = report["machine"]
+    print(f"machine: {describe(m)}")
+    print("| variant | iterations | train s | expert goals/step | greedy goals/step | fraction of expert (final) | best |")
+    print("|---|---|---|---|---|---|---|")
+    for r in results:
+        f = r["curve"][-1]
+        print(f"| {r['variant']} | {r['iterations']} | {r['train_seconds']:.0f} | {r['expert_throughput']:.3f} | "
+              f"{f['greedy_throughput']:.3f} | {100 * r['final_fraction_of_expert']:.0f}% | "
+              f"{100 * r['best_fraction_of_expert']:.0f}% |")
+    if args.plot:
+        print(f"plot: {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
