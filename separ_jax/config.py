@@ -104,6 +104,8 @@ class TrainConfig:
       model: model preset (``tiny``, ``small``, ``paper``).
       checkpoint_every: iterations between checkpoints (rounded up to whole chunks).
       eval_episodes: greedy evaluation episodes after training (0: none).
+      devices: data-parallel devices the environment batch is split over (1: no sharding,
+        0: every device; see :mod:`separ_jax.parallel`). ``num_envs`` must be divisible by it.
     """
 
     seed: int = 0
@@ -114,6 +116,7 @@ class TrainConfig:
     model: str = "tiny"
     checkpoint_every: int = 10
     eval_episodes: int = 16
+    devices: int = 1
     env: EnvSettings = EnvSettings()
     ppo: PPOSettings = PPOSettings()
     loss: LossSettings = LossSettings()
@@ -130,7 +133,7 @@ CHOICES = {
 }
 POSITIVE = {"iterations", "chunk", "num_envs", "rollout_steps", "checkpoint_every", "env.agents",
             "env.episode_steps", "ppo.epochs", "ppo.minibatches", "ppo.lr", "ppo.huber_delta"}
-NON_NEGATIVE = {"eval_episodes", "ppo.max_grad_norm", "ppo.clip", "ppo.value_coef", "ppo.entropy_coef",
+NON_NEGATIVE = {"eval_episodes", "devices", "ppo.max_grad_norm", "ppo.clip", "ppo.value_coef", "ppo.entropy_coef",
                 "loss.rl_weight", "loss.bc_weight", "loss.bc_weight_final", "loss.bc_decay_iterations"}
 UNIT = {"ppo.gamma", "ppo.gae_lambda", "env.reward_alpha"}
 

@@ -47,8 +47,11 @@ class RunResult:
 
 
 def _same_run(a: TrainConfig, b: TrainConfig) -> bool:
+    # The run length may grow, and the device count is an execution detail (checkpoints are
+    # device-independent), so neither makes another run.
     fa, fb = flatten(a), flatten(b)
-    fa.pop("iterations"), fb.pop("iterations")
+    for key in ("iterations", "devices"):
+        fa.pop(key), fb.pop(key)
     return fa == fb
 
 
@@ -66,15 +69,14 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
 
     config_path = os.path.join(out_dir, "config.toml")
     ckpt_path = os.path.join(out_dir, checkpoint.FILENAME)
-    metrics = MetricsWriter(os.path.join(out_dir, "metrics.jsonl"))
     if resume:
         if not os.path.exists(ckpt_path):
             raise InputError(f"{out_dir}: --resume but there is no checkpoint in this directory")
     elif os.path.exists(ckpt_path):
         raise InputError(f"{out_dir}: holds a run already (pass --resume to continue it, or another --out)")
+    trainer = trainer_for(config)  # before anything is written: a bad map or device count fails here
     os.makedirs(out_dir, exist_ok=True)
-
-    trainer = trainer_for(config)
+    metrics = MetricsWriter(os.path.join(out_dir, "metrics.jsonl"))
     runner = trainer.init(jax.random.PRNGKey(config.seed))
     done = 0
     if resume:
@@ -86,6 +88,7 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
         done = int(meta["iteration"])
         metrics.truncate_after(done)
         log(f"resuming {out_dir} at iteration {done}/{config.iterations}")
+    runner = trainer.place(runner)
     checkpoint.atomic_write_text(config_path, to_toml(config))
 
     total = config.iterations if stop_after is None else min(config.iterations, stop_after)

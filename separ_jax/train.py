@@ -35,11 +35,13 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.sharding import NamedSharding, PartitionSpec
 
 from env.environment import Environment
 from env.maps import load_map
 from env.types import EnvConfig, EnvState
 from experts import pibt
+from separ_jax import parallel
 from separ_jax.config import TrainConfig
 from separ_jax.model.api import SeparModel
 from separ_jax.model.config import make_config
@@ -144,9 +146,27 @@ class Trainer:
             optax.adam(config.ppo.lr, eps=1e-5),
         )
         self.traces = 0
-        self.run_chunk = jax.jit(self._run_chunk, static_argnums=1)
+        self.mesh = None  # a data-parallel mesh when the config spreads the envs over devices
+        if config.devices != 1:
+            devices = parallel.resolve_devices(config.devices, config.num_envs)
+            self.mesh = parallel.data_mesh(devices) if len(devices) > 1 else None
+        if self.mesh is None:
+            self.run_chunk = jax.jit(self._run_chunk, static_argnums=1)
+        else:
+            # Fixed in/out layouts: the state keeps its sharding from chunk to chunk (one compile).
+            shardings = parallel.runner_shardings(jax.eval_shape(self.init, jax.random.PRNGKey(0)), self.mesh)
+            replicated = NamedSharding(self.mesh, PartitionSpec())
+            self.run_chunk = jax.jit(self._run_chunk, static_argnums=1, in_shardings=(shardings,),
+                                     out_shardings=(shardings, replicated))
 
     # ------------------------------------------------------------------------ state
+    def place(self, runner: RunnerState) -> RunnerState:
+        """``runner`` laid out for :attr:`run_chunk`: sharded over the devices of a data-parallel
+        config (:mod:`separ_jax.parallel`), unchanged on one device."""
+        if self.mesh is None:
+            return runner
+        return parallel.shard(runner, self.mesh)
+
     def _fresh_actors(self, key: jax.Array) -> Actors:
         b, n = self.config.num_envs, self.config.env.agents
         k_env, k_exp = jax.random.split(key)
