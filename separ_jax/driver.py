@@ -127,12 +127,16 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
 
 
 def load_policy(path: str):
-    """``(config, params)`` of a checkpoint file or run directory, shape-checked."""
+    """``(config, params)`` of a checkpoint file or run directory, shape-checked.
+
+    The config comes back with ``devices = 1``: a policy trained data-parallel is evaluated on
+    one device, also on a machine with fewer devices than it was trained on.
+    """
     from separ_jax.train import trainer_for
 
     ckpt = os.path.join(path, checkpoint.FILENAME) if os.path.isdir(path) else path
     meta = checkpoint.read_meta(ckpt)
-    config = from_dict(meta["config"])
+    config = dataclasses.replace(from_dict(meta["config"]), devices=1)
     template = trainer_for(config).init(jax.random.PRNGKey(0))
     runner, meta = checkpoint.load(ckpt, template)
     return config, runner.params

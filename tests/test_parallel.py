@@ -58,6 +58,8 @@ SCRIPT = textwrap.dedent(r"""
     a, b = (jax.tree.leaves(jax.device_get(r.runner.params)) for r in (straight, resumed))
     out["resume_param_max_rel"] = max(float(np.max(np.abs(x - y)) / (np.max(np.abs(x)) + 1e-12)) for x, y in zip(a, b))
     out["resume_iterations"] = [r["iteration"] for r in read_metrics(os.path.join(tmp, "split", "metrics.jsonl"))]
+    run_training(resolve_config("smoke", None, base + ["iterations=1", "devices=2"]), os.path.join(tmp, "two"),
+                 log=quiet, progress_stream=devnull)
     print("RESULT " + json.dumps(out))
 """)
 
@@ -69,7 +71,7 @@ def two_device_run(tmp_path_factory):
     proc = subprocess.run([sys.executable, "-c", SCRIPT, tmp], env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT "))
-    return json.loads(line[len("RESULT "):])
+    return json.loads(line[len("RESULT "):]) | {"tmp": tmp}
 
 
 def test_the_env_batch_is_split_and_parameters_replicated(two_device_run):
@@ -110,3 +112,13 @@ def test_device_count_errors_are_one_line_and_write_nothing(tmp_path):
     with pytest.raises(InputError, match="devices=2 but only 1"):
         run_training(resolve_config("smoke", None, ["devices=2"]), str(out), log=lambda *_: None)
     assert not out.exists()
+
+
+def test_a_two_device_policy_evaluates_on_one_device(two_device_run):
+    from separ_jax.driver import load_policy
+    from separ_jax.evaluate import compare_with_expert
+
+    config, params = load_policy(os.path.join(two_device_run["tmp"], "two"))
+    assert config.devices == 1 and config.num_envs == 4
+    report = compare_with_expert(config, params, steps=8, episodes=2)
+    assert report["expert"]["collisions"] == 0 and 0 <= report["greedy"]["throughput"]
