@@ -384,6 +384,8 @@ def make_train(config: TrainConfig):
     """``train(key) -> (RunnerState, metrics)``: all ``config.iterations`` in one ``lax.scan``.
 
     ``key`` is a raw ``uint32[2]`` key; ``metrics`` holds ``[K]`` arrays per metric name.
+    The function builds its state inside, so it runs on one device whatever ``devices`` says;
+    for data-parallel runs use :class:`Trainer` (``place`` + ``run_chunk``) or the driver.
     """
     trainer = Trainer(config)
 
