@@ -37,8 +37,7 @@ from machine_info import describe, machine
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-VARIANTS = {"mixed": [], "bc_only": ["loss.rl_weight=0", "loss.bc_weight=1", "loss.bc_weight_final=1"],
-            "rl_only": ["loss.rl_weight=1", "loss.bc_weight=0", "loss.bc_weight_final=0"]}
+VARIANTS = {"mixed": "demo", "bc_only": "bc_only", "rl_only": "rl_only"}  # variant -> separ_jax.config preset
 COLOURS = {"mixed": (31, 119, 180), "bc_only": (44, 160, 44), "rl_only": (214, 39, 40)}
 
 
@@ -74,7 +73,7 @@ def train_variant(name: str, overrides: list[str], eval_every: int, episodes: in
     from separ_jax.config import resolve_config
     from separ_jax.train import Trainer
 
-    config = resolve_config("demo", None, [*VARIANTS[name], *overrides])
+    config = resolve_config(VARIANTS[name], None, overrides)
     trainer = Trainer(config)
     evaluate, expert_tp, instances = make_evaluator(config, episodes, seed=config.seed + 1)
     runner = trainer.init(jax.random.PRNGKey(config.seed))
@@ -104,7 +103,7 @@ def train_variant(name: str, overrides: list[str], eval_every: int, episodes: in
             curve.append(point(done, seconds, last))
             next_eval = (done // eval_every + 1) * eval_every
     final = curve[-1]
-    return {"variant": name, "overrides": [*VARIANTS[name], *overrides], "iterations": done,
+    return {"variant": name, "preset": VARIANTS[name], "overrides": overrides, "iterations": done,
             "train_seconds": round(seconds, 1), "expert_throughput": expert_tp,
             "final_fraction_of_expert": final["fraction_of_expert"],
             "best_fraction_of_expert": max(p["fraction_of_expert"] for p in curve),
