@@ -25,6 +25,10 @@ SCRIPT = textwrap.dedent(r"""
     from separ_jax.progress import read_metrics
     from separ_jax.train import trainer_for
 
+    def max_rel(params_a, params_b):  # largest |a - b| / max|a| over the parameter leaves
+        pairs = zip(*(jax.tree.leaves(jax.device_get(p)) for p in (params_a, params_b)))
+        return max(float(np.max(np.abs(a - b)) / (np.max(np.abs(a)) + 1e-12)) for a, b in pairs)
+
     out = {"devices": len(jax.devices())}
     base = ["chunk=1", "num_envs=4", "ppo.minibatches=2", "eval_episodes=0", "checkpoint_every=1"]
     runs = {}
@@ -43,8 +47,7 @@ SCRIPT = textwrap.dedent(r"""
     out["params_replicated"] = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(runner.params))
     out["compiles"] = trainer.run_chunk._cache_size()
     out["traces"] = trainer.traces
-    p1, p2 = (jax.tree.leaves(jax.device_get(runs[d][1].params)) for d in (1, 2))
-    out["param_max_rel"] = max(float(np.max(np.abs(a - b)) / (np.max(np.abs(a)) + 1e-12)) for a, b in zip(p1, p2))
+    out["param_max_rel"] = max_rel(runs[1][1].params, runs[2][1].params)
     out["metrics"] = [runs[1][2], runs[2][2]]
 
     # A run checkpointed on 2 devices resumes on 1 (checkpoints are device-independent).
@@ -55,8 +58,7 @@ SCRIPT = textwrap.dedent(r"""
     straight = run_training(cfg(1), os.path.join(tmp, "straight"), log=quiet, progress_stream=devnull)
     run_training(cfg(2), os.path.join(tmp, "split"), log=quiet, progress_stream=devnull, stop_after=2)
     resumed = run_training(cfg(1), os.path.join(tmp, "split"), resume=True, log=quiet, progress_stream=devnull)
-    a, b = (jax.tree.leaves(jax.device_get(r.runner.params)) for r in (straight, resumed))
-    out["resume_param_max_rel"] = max(float(np.max(np.abs(x - y)) / (np.max(np.abs(x)) + 1e-12)) for x, y in zip(a, b))
+    out["resume_param_max_rel"] = max_rel(straight.runner.params, resumed.runner.params)
     out["resume_iterations"] = [r["iteration"] for r in read_metrics(os.path.join(tmp, "split", "metrics.jsonl"))]
     run_training(resolve_config("smoke", None, base + ["iterations=1", "devices=2"]), os.path.join(tmp, "two"),
                  log=quiet, progress_stream=devnull)
