@@ -6,8 +6,9 @@ MAPF with random goals, random actions, the ``soft`` collision rule on both side
 ``step``; we replace that method on the instance with one that returns nothing, so both sides
 time the dynamics and goal bookkeeping only).
 
-Ours: ``jax.jit`` of a ``lax.scan`` over ``--steps`` steps of ``vmap(env.step)`` over B
-environments. Pogema: one environment, a Python loop. On both sides the random actions are
+Ours: the rollout engine (``env.rollout.make_rollout`` with ``ReplayPolicy`` playing the
+pre-drawn actions), one ``jax.jit`` of a ``lax.scan`` over ``--steps`` steps of
+``vmap(env.step)`` over B environments. Pogema: one environment, a Python loop. On both sides the random actions are
 drawn beforehand with numpy and not timed. The first call (compile) is excluded; our figure is
 the median of ``--repeats`` timed calls.
 
@@ -49,17 +50,18 @@ def ours(grid_map, n: int, batch: int, steps: int, repeats: int) -> dict:
 
     env = Environment(grid_map, EnvConfig(num_agents=n, max_steps=10**9, task="lmapf", collision="pogema_soft"), distances=False)
 
+    from env.rollout import ReplayPolicy, RolloutState, make_rollout
+
+    # The rollout engine with the pre-drawn actions as the policy's parameters (the same actions
+    # pogema gets), so the figure is the engine's own per-step cost.
+    replay = ReplayPolicy()
+    rollout = make_rollout(env, replay, steps)
+
     @jax.jit
     def run(params, key, actions, states):
-
-        def body(carry, step_actions):
-            states, key = carry
-            key, k_step = jax.random.split(key)
-            states, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k_step, batch), states, step_actions, params)
-            return (states, key), None
-
-        (states, _), _ = jax.lax.scan(body, (states, key), actions)
-        return jnp.sum(states.goals_reached)
+        start = RolloutState(env=states, policy=replay.init(jax.random.split(key, batch)))
+        final, _ = rollout(actions, params, None, start, key)
+        return jnp.sum(final.env.goals_reached)
 
     rng = np.random.default_rng(0)
     draws = [jnp.asarray(rng.integers(0, 5, size=(steps, batch, n), dtype=np.int8)) for _ in range(repeats + 1)]
@@ -98,33 +100,31 @@ def ours_obs(grid_map, n: int, batch: int, steps: int, repeats: int, fov: int = 
     import jax.numpy as jnp
 
     from env.environment import Environment
-    from env.observation import make_observation_tables, observe
+    from env.observation import make_observation_tables
     from env.types import EnvConfig
 
     env = Environment(grid_map, EnvConfig(num_agents=n, max_steps=10**9, task="lmapf", collision="pogema_soft"))
     tables = make_observation_tables(env)
     cpu = jax.default_backend() == "cpu"
 
+    from env.rollout import ReplayPolicy, RolloutState, make_rollout
+
+    def consume(record):
+        bits = jax.lax.bitcast_convert_type(record.obs, jnp.uint16).astype(jnp.uint32)
+        # On CPU observe writes the whole [B, N, 13, m, m] buffer in one conditional branch (see
+        # env.observation._in_own_loop), which XLA cannot compute in part, so one element keeps
+        # all of it; a full reduction here would cost more than the observation itself (XLA:CPU
+        # reduces with scalar loops).
+        return bits[0, 0, 0, 0, 0] if cpu else jnp.sum(bits)
+
+    replay = ReplayPolicy(observation_fov=fov)  # the engine observes every step for it
+    rollout = make_rollout(env, replay, steps, emit=consume)
+
     @jax.jit
     def run(params, tables, key, actions, states):
-        def body(carry, step_actions):
-            states, key, check = carry
-            key, k_step = jax.random.split(key)
-            obs = jax.vmap(observe, in_axes=(None, 0, None, None))(params, states, tables, fov)  # [B, N, 13, m, m]
-            bits = jax.lax.bitcast_convert_type(obs, jnp.uint16).astype(jnp.uint32)
-            if cpu:
-                # On CPU observe writes the whole [B, N, 13, m, m] buffer in one conditional
-                # branch (see env.observation._in_own_loop), which XLA cannot compute in part,
-                # so one element keeps all of it; a full reduction here would cost more than
-                # the observation itself (XLA:CPU reduces with scalar loops).
-                check = check + bits[0, 0, 0, 0, 0]
-            else:
-                check = check + jnp.sum(bits)
-            states, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k_step, batch), states, step_actions, params)
-            return (states, key, check), None
-
-        (states, _, check), _ = jax.lax.scan(body, (states, key, jnp.uint32(0)), actions)
-        return jnp.sum(states.goals_reached), check
+        start = RolloutState(env=states, policy=replay.init(jax.random.split(key, batch)))
+        final, check = rollout(actions, params, tables, start, key)
+        return jnp.sum(final.env.goals_reached), jnp.sum(check)
 
     rng = np.random.default_rng(0)
     draws = [jnp.asarray(rng.integers(0, 5, size=(steps, batch, n), dtype=np.int8)) for _ in range(repeats + 1)]

@@ -5,7 +5,7 @@ the seeded order stream with an unlimited backlog (a free agent always takes an 
 ``stay`` collision rule, random starts, for 32..512 agents.
 
 Ours: ``jax.jit`` of one ``lax.scan`` over ``--steps`` steps of ``vmap(env.step ∘ pibt.plan)``
-over B environments (``experts.rollout.make_rollout``); the compile is excluded, the figure is
+over B environments (``experts.rollout.baseline_rollout`` on :mod:`env.rollout`); the compile is excluded, the figure is
 the fastest of ``--repeats`` timed calls (the machine is shared: the minimum is the least
 disturbed). "ours step" = rollout time / (steps × B): planning plus the env step. "ours plan" =
 the planner alone: one jitted ``vmap(pibt.plan)`` call over the B envs for each of 16 states
@@ -47,9 +47,9 @@ def ours(env, batch: int, steps: int, repeats: int, seed: int, samples: int = 16
     import jax
 
     from experts import pibt
-    from experts.rollout import make_rollout
+    from experts.rollout import baseline_rollout
 
-    run = make_rollout(env, steps, policy="pibt", sample_every=max(1, steps // samples))
+    run = baseline_rollout(env, steps, policy="pibt", sample_every=max(1, steps // samples))
     keys = jax.random.split(jax.random.key(seed), batch)
     t0 = time.perf_counter()
     out = jax.block_until_ready(run(env.params, keys))
@@ -109,9 +109,10 @@ def reference(env, steps: int, seed: int, batch: int) -> dict:
     ref = ReferencePIBT.from_params(env.params)
     step = jax.jit(env.step)
     expert_np = jax.device_get(expert)
-    # The env-step keys of ours' env 0 (make_rollout splits each step key into action and env
-    # keys), prepared before timing so that the loop holds only the plan, the step and transfers.
-    env_keys = [jax.random.split(k)[1] for k in jax.random.split(k_run, steps)]
+    # The env-step keys of ours' env 0 (env.rollout: the run key of instance 0 drives the batch;
+    # each step key splits into four, the third split over the environments), prepared before
+    # timing so that the loop holds only the plan, the step and transfers.
+    env_keys = [jax.random.split(jax.random.split(k, 4)[2], batch)[0] for k in jax.random.split(k_run, steps)]
     # Warm up every op of the loop body (the step's compile, the transfers).
     warm = state
     for k in env_keys[:2]:
@@ -148,7 +149,7 @@ def main(argv=None) -> int:
 
     from env.environment import Environment
     from env.errors import InputError
-    from env.maps import load_map
+    from env.map_specs import load_map
     from env.types import EnvConfig
 
     result = {"machine": machine(), "setting": "mapd, seeded unlimited order stream, collision stay", "rows": []}

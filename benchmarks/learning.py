@@ -49,18 +49,19 @@ def make_evaluator(config, episodes: int, seed: int):
     import numpy as np
 
     from env.environment import Environment
-    from env.maps import load_map
+    from env.map_specs import load_map
+    from env.observation import make_observation_tables
     from separ_jax.evaluate import expert_rollout, policy_rollout
-    from separ_jax.train import env_config_of
 
-    env = Environment(load_map(config.env.map), env_config_of(config))
+    env = Environment(load_map(config.env.map), config.env.env_config())
+    tables = make_observation_tables(env)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    greedy = policy_rollout(config, env, True, episodes)
-    expert = jax.device_get(expert_rollout(env, episodes)(env.params, keys))
+    greedy = policy_rollout(config, env, True)
+    expert = jax.device_get(expert_rollout(env)(env.params, keys))
     expert_tp = float(np.mean(expert["throughput"]))
 
     def evaluate(params) -> dict:
-        m = jax.device_get(greedy(params, env.params, keys))
+        m = jax.device_get(greedy(params, env.params, tables, keys))
         return {k: float(np.mean(v)) for k, v in m.items()}
 
     instances = dataclasses.asdict(env.config) | {"map": config.env.map, "episodes": episodes, "seed": seed}

@@ -45,7 +45,7 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
     from env.environment import Environment
     from env.scenarios import pogema_env_config, pogema_instance
     from experts.batching import pad_map, stack_params
-    from experts.rollout import make_rollout
+    from experts.rollout import baseline_rollout
 
     prefix = f"02-mazes-{task}"
     config = pogema_env_config(str(root / f"{prefix}-eval-config.yaml"), n)
@@ -58,7 +58,7 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
     build_s = time.perf_counter() - t0
 
     steps = config.max_steps
-    run = make_rollout(envs[0], steps, policy="pibt", params_batched=True)
+    run = baseline_rollout(envs[0], steps, policy="pibt", params_batched=True)
     keys = jax.random.split(jax.random.key(seed), len(envs))  # only the expert's tie-breaks use it
     t0 = time.perf_counter()
     jax.block_until_ready(run(params, keys))

@@ -75,7 +75,7 @@ def train_speed(preset: str, overrides: list[str], repeats: int, log=print) -> d
         times.append(time.perf_counter() - t0)
     assert not bool(runner.nonfinite), "training state went non-finite during the benchmark"
 
-    rollout = jax.jit(lambda r: trainer._rollout(r.params, r.policy, r.key, "policy"))
+    rollout = jax.jit(lambda r: trainer.rollout(r.params, trainer.env.params, trainer.tables, r.policy, r.key))
     jax.block_until_ready(rollout(runner))
     roll_times = []
     for _ in range(repeats):
@@ -83,7 +83,7 @@ def train_speed(preset: str, overrides: list[str], repeats: int, log=print) -> d
         jax.block_until_ready(rollout(runner))
         roll_times.append(time.perf_counter() - t0)
 
-    n, b, t = config.env.agents, config.num_envs, config.rollout_steps
+    n, b, t = config.env.num_agents, config.num_envs, config.rollout_steps
     agent_steps = n * b * t
     seconds = statistics.median(times)
     flops = training_flops_per_agent_step(make_config(preset, fov=config.env.fov), n, t, config.ppo.epochs,

@@ -1,20 +1,27 @@
 """The environment: pure ``reset`` / ``step`` over :class:`env.types.EnvState` (SPEC §3.3–3.7).
 
-Typical use::
+Typical use (``load_map`` from :mod:`env.map_specs`)::
 
     env = Environment(load_map("warehouse_small"), EnvConfig(num_agents=64, task="mapd"))
     state = env.reset(jax.random.key(0))
     state, reward, done, info = env.step(jax.random.key(1), state, actions)   # actions [N]
 
-``reset`` and ``step`` are pure and jittable; ``jax.vmap`` over keys/states batches them, and
-``jax.jit`` of a ``lax.scan`` over ``step`` gives a rollout. ``params`` defaults to the
-environment's own map constants; passing it explicitly (it is a pytree) lets a jitted function
-take it as an argument instead of baking it in as a constant, and lets same-shaped maps or
-instances be vmapped. ``step`` does not reset a finished episode: wrap it (or call ``reset``)
-where an auto-resetting loop is wanted, so evaluation code sees the true final state.
+N is ``config.num_agents`` throughout. ``reset`` and ``step`` are pure and jittable; ``jax.vmap``
+over keys/states batches them, and ``jax.jit`` of a ``lax.scan`` over ``step`` gives a rollout.
+``params`` defaults to the environment's own map constants; passing it explicitly (it is a
+pytree) lets a jitted function take it as an argument instead of baking it in as a constant,
+and lets same-shaped maps or instances be vmapped. ``step`` does not reset a finished episode:
+wrap it (or call ``reset``) where an auto-resetting loop is wanted, so evaluation code sees the
+true final state.
+
+One step, in order: the move (:func:`env.dynamics.resolve_moves`; a refused move is
+``blocked``, and ``state.collisions`` counts them), goals reached, the task's goal bookkeeping
+(:func:`env.tasks.advance`), rewards (:func:`env.rewards.step_rewards`), done
+(:func:`env.tasks.termination`).
 
 Episode semantics:
-  * every step costs ``step_penalty`` per agent, plus ``collision_penalty`` for a refused move;
+  * every step costs ``step_penalty`` per agent, plus ``collision_penalty`` for a blocked move
+    (the numbers and the reward modes: :mod:`env.rewards`);
   * an agent "reaches" its goal when it stands on it after the move (``lmapf``: then it gets
     its next goal at once, like POGEMA's ``on_target: restart``; ``mapf``: its goal stays, like
     ``on_target: nothing``, and the goal reward is paid on arrival only);
@@ -31,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from env import analysis, dynamics, tasks
+from env import analysis, dynamics, rewards, tasks
 from env.errors import InputError
 from env.maps import GridMap, check_free_cells
 from env.types import DROPPING, IDLE, EnvConfig, EnvParams, EnvState, StepInfo
@@ -155,43 +162,23 @@ class Environment:
         """
         params = self.params if params is None else params
         cfg = self.config
+        # move
         positions, blocked = dynamics.resolve_moves(state.positions, actions, params.obstacles, cfg.collision)
-        time = state.time + 1
-        cell_of_goal = params.goal_cells[jnp.maximum(state.goals, 0)]
-        reached = (state.goals >= 0) & jnp.all(positions == cell_of_goal, axis=-1)
-        state = state.replace(positions=positions, time=time, collisions=state.collisions + blocked)
-
-        goal_reward = jnp.zeros(positions.shape[:1], jnp.float32)
-        delivered = jnp.zeros_like(reached)
-        if cfg.task == "mapd":
-            state, picked, delivered = tasks.advance_mapd(cfg, params, state, reached)
-            goal_reward = cfg.pickup_reward * picked + cfg.dropoff_reward * delivered
-            events = reached
-        elif cfg.task == "lmapf":
-            if params.goal_sequences is not None:
-                new_goals, new_index = tasks.next_in_sequence(params, state.sequence_index)
-                state = state.replace(sequence_index=jnp.where(reached, new_index, state.sequence_index))
-            else:
-                new_goals = tasks.sample_new_goals(key, params, state.goals)
-            state = state.replace(goals=jnp.where(reached, new_goals, state.goals))
-            goal_reward = cfg.dropoff_reward * reached
-            events = reached
-        else:  # mapf: the goal stays; the arrival step is kept while the agent stays on it
-            arrived = reached & (state.arrival_step == 0)
-            state = state.replace(arrival_step=jnp.where(reached, jnp.where(arrived, time, state.arrival_step), 0))
-            goal_reward = cfg.dropoff_reward * arrived
-            events = arrived
-
-        state = state.replace(
-            goals_reached=state.goals_reached + events,
-            steps_since_goal=jnp.where(events, 0, state.steps_since_goal + 1),
-        )
-        individual = cfg.step_penalty + cfg.collision_penalty * blocked + goal_reward
-        reward = _shape_reward(cfg, individual.astype(jnp.float32))
-        truncated = time >= cfg.max_steps
-        terminated = jnp.all(reached) if cfg.task == "mapf" else jnp.array(False)
+        state = state.replace(positions=positions, time=state.time + 1, collisions=state.collisions + blocked)
+        # goals reached: judged against the goals held before the step
+        reached = tasks.reached_goals(params, state.goals, positions)
+        # tasks advance
+        state, events = tasks.advance(cfg, key, params, state, reached)
+        # rewards
+        reward = rewards.step_rewards(cfg, blocked, events.final, events.picked)
+        # done
+        terminated, truncated = tasks.termination(cfg, state, reached)
         info = StepInfo(
-            blocked=blocked, reached_goal=reached, delivered=delivered, terminated=terminated, truncated=truncated
+            blocked=blocked,
+            reached_goal=reached,
+            delivered=events.delivered,
+            terminated=terminated,
+            truncated=truncated,
         )
         return state, reward, terminated | truncated, info
 
@@ -230,15 +217,6 @@ class Environment:
                 makespan=jnp.max(cost),
             )
         return out
-
-
-def _shape_reward(cfg: EnvConfig, individual: jax.Array) -> jax.Array:
-    if cfg.reward_mode == "individual":
-        return individual
-    total = jnp.sum(individual)
-    if cfg.reward_mode == "global":
-        return jnp.broadcast_to(jnp.mean(individual), individual.shape)
-    return cfg.reward_alpha * individual + (1.0 - cfg.reward_alpha) * (total - individual)
 
 
 # ---------------------------------------------------------------------- building the constants

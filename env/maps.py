@@ -13,8 +13,9 @@ one):
   ``$`` free goal-only, ``!`` free neither), single grids or a ``maps.yaml`` of them;
 * numpy arrays (``bool`` or ``0/1``, True = obstacle).
 
-:func:`load_map` resolves a user-facing map spec: a warehouse preset name, a ``.map`` file, a
-grid ``.txt`` file, ``FILE.yaml:NAME`` for one entry of a POGEMA ``maps.yaml``, or a ``.npy``.
+:func:`env.map_specs.load_map` resolves a user-facing map spec (a preset name or one of these
+files); it lives in its own module because it needs the warehouse generator, which builds on
+this one.
 """
 
 from __future__ import annotations
@@ -362,35 +363,3 @@ def load_pogema_map(path: str, entry: str) -> GridMap:
         near = ", ".join(sorted(maps)[:5])
         raise InputError(f"{path}: no map named {entry!r} (has {len(maps)} maps, e.g. {near})")
     return maps[entry]
-
-
-def load_map(spec: str) -> GridMap:
-    """Resolves a user-facing map spec.
-
-    ``spec`` is one of: a warehouse preset name (``warehouse_small`` ...), ``FILE.yaml:NAME``
-    (an entry of a POGEMA ``maps.yaml``), a MovingAI ``.map`` file, a POGEMA grid ``.txt`` file,
-    or a ``.npy`` array (True/1 = obstacle).
-    """
-    from env import warehouse
-
-    if spec in warehouse.PRESETS:
-        return warehouse.make_preset(spec)
-    base, sep, entry = spec.rpartition(":")
-    if sep and base.endswith((".yaml", ".yml")) and entry:
-        return load_pogema_map(base, entry)
-    if spec.endswith((".yaml", ".yml")):
-        raise InputError(f"{spec}: a maps.yaml holds several maps: name one as {spec}:NAME")
-    if spec.endswith(".map"):
-        return load_movingai_map(spec)
-    if spec.endswith(".npy"):
-        try:
-            arr = np.load(spec, allow_pickle=False)
-        except FileNotFoundError:
-            raise InputError(f"{spec}: no such file") from None
-        except (ValueError, OSError) as e:
-            raise InputError(f"{spec}: not a readable .npy array ({e})") from None
-        return from_array(arr, name=os.path.basename(spec))
-    if os.path.exists(spec) or spec.endswith(".txt"):
-        return parse_pogema_string(_read_text(spec), name=spec)
-    presets = ", ".join(sorted(warehouse.PRESETS))
-    raise InputError(f"{spec}: not a preset ({presets}) nor an existing map file")

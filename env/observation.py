@@ -4,7 +4,7 @@
 
     tables = make_observation_tables(env)          # once per map, on the host
     obs = observe(env.params, state, tables)       # [N, 13, 11, 11] bfloat16, jitted
-    obs = jax.vmap(observe, in_axes=(None, 0, None))(env.params, states, tables)  # [B, N, ...]
+    obs = observe_batch(env.params, states, tables)  # [B, N, 13, 11, 11] for B states
 
 The view of agent ``i`` at ``(r, c)`` covers rows ``r - m//2 .. r + m//2`` and columns
 ``c - m//2 .. c + m//2``; view cell ``[a, b]`` is map cell ``(r - m//2 + a, c - m//2 + b)``, so
@@ -460,6 +460,20 @@ def observe(
         return jax.lax.bitcast_convert_type(value.astype(uint), dtype)  # [N, 13, m*m]
 
     return _in_own_loop(always, decode, code_word, win).reshape(n, NUM_CHANNELS, m, m)
+
+
+def observe_batch(params: EnvParams, states: EnvState, tables: ObservationTables, fov: int = DEFAULT_FOV,
+                  params_axis: int | None = None, dtype=jnp.bfloat16) -> jax.Array:
+    """:func:`observe` over a batch of environments: ``[B, N, 13, m, m]``.
+
+    The one binding of the observation that training, evaluation, the rollout engine
+    (:mod:`env.rollout`) and :class:`env.wrappers.ObservationWrapper` use. The map's ``tables``
+    are an argument like ``params`` (never closure constants of the compiled program), so one
+    compiled program serves every map of the same shape. ``params_axis``: ``None`` (one map for
+    the batch) or 0 (``params`` and ``tables`` carry the batch axis too).
+    """
+    one = lambda p, s, t: observe(p, s, t, fov, dtype)
+    return jax.vmap(one, in_axes=(params_axis, 0, params_axis))(params, states, tables)
 
 
 @jax.jit

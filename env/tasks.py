@@ -7,9 +7,15 @@
 * ``mapd``: orders ``(pickup, drop-off)`` come from a seeded stream (order ``k`` is a pure
   function of the episode's order key and ``k``) or from an order file; free agents, ranked by
   index, take consecutive released orders. An exhausted stream leaves agents IDLE.
+
+One step's bookkeeping, after the move: :func:`reached_goals` (who stands on its goal), then
+:func:`advance` (the task's goal update, returning the step's :class:`GoalEvents`, which the
+rewards and the info are computed from), then :func:`termination`.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -37,9 +43,9 @@ def sample_new_goals(key: jax.Array, params: EnvParams, current: jax.Array) -> j
     g = params.goal_cells.shape[0]
     if g == 1:
         return jnp.zeros_like(current)
-    seed = jax.random.bits(key, (), jnp.uint32)
+    word = jax.random.bits(key, (), jnp.uint32)
     agent = jnp.arange(current.shape[0], dtype=jnp.uint32)
-    draw = (_mix32(seed ^ _mix32(agent + jnp.uint32(0x9E3779B9))) % jnp.uint32(g - 1)).astype(jnp.int32)
+    draw = (_mix32(word ^ _mix32(agent + jnp.uint32(0x9E3779B9))) % jnp.uint32(g - 1)).astype(jnp.int32)
     return jnp.where(draw >= current, draw + 1, draw)
 
 
@@ -121,3 +127,96 @@ def advance_mapd(
         deliveries=state.deliveries + delivered.astype(jnp.int32),
     )
     return assign_orders(config, params, state), picked, delivered
+
+
+class GoalEvents(NamedTuple):
+    """What the agents achieved in one step, each ``[N]`` bool (``picked`` may be ``None``).
+
+    Attributes:
+      picked: reached its pickup (``mapd``); ``None`` in ``mapf``/``lmapf``, which have none.
+      final: reached a final goal, paid the drop-off reward: a drop-off (``mapd``), a goal
+        (``lmapf``), the first step of an arrival that then stays (``mapf``).
+      delivered: completed an order (``mapd``); all False otherwise.
+      counted: counted in ``EnvState.goals_reached`` and resets ``steps_since_goal``
+        (``mapd``: pickups and drop-offs; ``lmapf``: goals; ``mapf``: arrivals).
+    """
+
+    picked: Optional[jax.Array]
+    final: jax.Array
+    delivered: jax.Array
+    counted: jax.Array
+
+
+def reached_goals(params: EnvParams, goals: jax.Array, positions: jax.Array) -> jax.Array:
+    """``[N]`` bool: standing on the current goal. ``goals [N]`` goal-set ids (-1 = none, never
+    reached), ``positions [N, 2]`` int32 cells after the move."""
+    cell_of_goal = params.goal_cells[jnp.maximum(goals, 0)]
+    return (goals >= 0) & jnp.all(positions == cell_of_goal, axis=-1)
+
+
+def advance_lmapf(key: jax.Array, params: EnvParams, state: EnvState, reached: jax.Array) -> EnvState:
+    """Agents on their goal (``reached [N]`` bool) get the next one at once: the next entry of
+    their goal sequence when the instance has them, else a goal sampled with ``key``."""
+    if params.goal_sequences is not None:
+        new_goals, new_index = next_in_sequence(params, state.sequence_index)
+        state = state.replace(sequence_index=jnp.where(reached, new_index, state.sequence_index))
+    else:
+        new_goals = sample_new_goals(key, params, state.goals)
+    return state.replace(goals=jnp.where(reached, new_goals, state.goals))
+
+
+def advance_mapf(state: EnvState, reached: jax.Array) -> tuple[EnvState, jax.Array]:
+    """The goal stays; ``arrival_step`` keeps the step an agent arrived while it stays on it.
+
+    ``state.time`` must already count this step. Returns ``(state, arrived [N] bool)``: on the
+    goal this step and not the step before.
+    """
+    arrived = reached & (state.arrival_step == 0)
+    arrival_step = jnp.where(reached, jnp.where(arrived, state.time, state.arrival_step), 0)
+    return state.replace(arrival_step=arrival_step), arrived
+
+
+def count_goals(state: EnvState, counted: jax.Array) -> EnvState:
+    """Adds ``counted [N]`` bool to ``goals_reached`` and restarts those agents' ``steps_since_goal``."""
+    return state.replace(
+        goals_reached=state.goals_reached + counted,
+        steps_since_goal=jnp.where(counted, 0, state.steps_since_goal + 1),
+    )
+
+
+def advance(
+    config: EnvConfig, key: jax.Array, params: EnvParams, state: EnvState, reached: jax.Array
+) -> tuple[EnvState, GoalEvents]:
+    """The task's goal bookkeeping for one step, after the move.
+
+    Args:
+      config: selects the task.
+      key: PRNG key (sampled ``lmapf`` goals only).
+      params: map constants.
+      state: the state after the move (``time`` already counts this step).
+      reached: ``[N]`` bool from :func:`reached_goals` on the pre-step goals.
+    Returns:
+      ``(state, events)``: goals, phases, orders and goal counters advanced; see :class:`GoalEvents`.
+    """
+    none = jnp.zeros_like(reached)
+    if config.task == "mapd":
+        state, picked, delivered = advance_mapd(config, params, state, reached)
+        events = GoalEvents(picked=picked, final=delivered, delivered=delivered, counted=reached)
+    elif config.task == "lmapf":
+        state = advance_lmapf(key, params, state, reached)
+        events = GoalEvents(picked=None, final=reached, delivered=none, counted=reached)
+    else:
+        state, arrived = advance_mapf(state, reached)
+        events = GoalEvents(picked=None, final=arrived, delivered=none, counted=arrived)
+    return count_goals(state, events.counted), events
+
+
+def termination(config: EnvConfig, state: EnvState, reached: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(terminated [] bool, truncated [] bool)`` after a step.
+
+    ``truncated``: the step limit (a time limit: learners bootstrap through it). ``terminated``:
+    ``mapf`` only, every agent on its goal (``reached [N]`` bool); lifelong modes never end.
+    """
+    truncated = state.time >= config.max_steps
+    terminated = jnp.all(reached) if config.task == "mapf" else jnp.array(False)
+    return terminated, truncated

@@ -4,6 +4,11 @@
 holds the map constants as device arrays, built once per map; ``EnvState`` is the per-episode
 state. Both are pytrees, so ``jax.vmap`` over states (and over params of same-shaped maps)
 gives batched environments.
+
+Names used across :mod:`env`: N = ``num_agents`` (shapes ``[N]``, ``[N, 2]``); ``key`` is a
+JAX PRNG key; ``blocked`` (``[N]`` bool) marks the moves refused in one step (obstacle, map
+edge, vertex or swap conflict); ``collisions`` is the count of blocked moves (the
+``EnvState`` counter and the ``collisions`` metric).
 """
 
 from __future__ import annotations
@@ -48,7 +53,8 @@ class EnvConfig:
         (alpha R_i + (1 - alpha) sum_{j != i} R_j, the paper's formula).
       reward_alpha: alpha of the ``partial`` mode.
       goal_reward: ``split`` (+5 pickup, +5 drop-off) or ``final`` (0 pickup, +10 drop-off);
-        a ``mapf``/``lmapf`` goal is worth the drop-off reward.
+        a ``mapf``/``lmapf`` goal is worth the drop-off reward (the numbers live in
+        :mod:`env.rewards`).
       step_penalty: reward per agent per step, moving or staying.
       collision_penalty: added for an agent whose move was blocked (obstacle, map edge, conflict).
       order_rate: seeded MAPD order stream: new orders released per step (fractions
@@ -85,14 +91,6 @@ class EnvConfig:
         for ok, message in checks:
             if not ok:
                 raise InputError(f"env config: {message}")
-
-    @property
-    def pickup_reward(self) -> float:
-        return 5.0 if self.goal_reward == "split" else 0.0
-
-    @property
-    def dropoff_reward(self) -> float:
-        return 5.0 if self.goal_reward == "split" else 10.0
 
 
 @struct.dataclass
@@ -138,14 +136,14 @@ class EnvState:
     arrival_step: jax.Array  # [N] int32 mapf: step it arrived on its goal and stayed, 0 if off
     goals_reached: jax.Array  # [N] int32 goals reached (pickups and drop-offs in mapd)
     deliveries: jax.Array  # [N] int32 completed orders (mapd)
-    collisions: jax.Array  # [N] int32 blocked moves
+    collisions: jax.Array  # [N] int32 blocked moves so far (the collision count)
 
 
 @struct.dataclass
 class StepInfo:
     """What happened in one step, per agent (``[N]``) and per environment (``[]``)."""
 
-    blocked: jax.Array  # [N] bool move refused (obstacle, edge, vertex or swap conflict)
+    blocked: jax.Array  # [N] bool move refused this step (obstacle, edge, vertex or swap conflict)
     reached_goal: jax.Array  # [N] bool reached its current goal this step
     delivered: jax.Array  # [N] bool completed an order this step (mapd)
     terminated: jax.Array  # [] bool mapf: every agent on its goal

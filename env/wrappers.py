@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from env.environment import Environment
-from env.observation import DEFAULT_FOV, make_observation_tables, observe
+from env.observation import DEFAULT_FOV, ObservationTables, make_observation_tables, observe
 from env.types import EnvParams, EnvState, StepInfo
 
 
@@ -46,17 +46,23 @@ class ObservationWrapper:
         self.dtype = dtype
         self.tables = make_observation_tables(env)
 
-    def observe(self, state: EnvState, params: Optional[EnvParams] = None) -> jax.Array:
-        """``[N, 13, m, m]`` observation of ``state``."""
+    def observe(self, state: EnvState, params: Optional[EnvParams] = None,
+                tables: Optional[ObservationTables] = None) -> jax.Array:
+        """``[N, 13, m, m]`` observation of ``state`` (:func:`env.observation.observe`, the same
+        function training and evaluation use). ``params``/``tables`` default to this map's;
+        pass them to a jitted caller as arguments to keep them out of its program."""
         params = self.env.params if params is None else params
-        return observe(params, state, self.tables, self.fov, self.dtype)
+        tables = self.tables if tables is None else tables
+        return observe(params, state, tables, self.fov, self.dtype)
 
-    def reset(self, key: jax.Array, params: Optional[EnvParams] = None) -> tuple[jax.Array, EnvState]:
+    def reset(self, key: jax.Array, params: Optional[EnvParams] = None,
+              tables: Optional[ObservationTables] = None) -> tuple[jax.Array, EnvState]:
         """``(obs [N, 13, m, m], state)`` of a fresh episode."""
         state = self.env.reset(key, params)
-        return self.observe(state, params), state
+        return self.observe(state, params, tables), state
 
-    def step(self, key: jax.Array, state: EnvState, actions: jax.Array, params: Optional[EnvParams] = None):
+    def step(self, key: jax.Array, state: EnvState, actions: jax.Array, params: Optional[EnvParams] = None,
+             tables: Optional[ObservationTables] = None):
         """``(obs, state, reward [N], done [], info WrappedInfo)``; see the module docstring."""
         k_step, k_reset = jax.random.split(key)
         nxt, reward, done, info = self.env.step(k_step, state, actions, params)
@@ -64,4 +70,4 @@ class ObservationWrapper:
         if self.auto_reset:
             fresh = self.env.reset(k_reset, params)
             out = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, nxt)
-        return self.observe(out, params), out, reward, done, WrappedInfo(step=info, final_state=nxt)
+        return self.observe(out, params, tables), out, reward, done, WrappedInfo(step=info, final_state=nxt)

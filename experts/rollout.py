@@ -1,10 +1,11 @@
-"""Jitted rollouts driven by a baseline policy (PIBT or uniform random) over a batch of envs.
+"""Baseline episodes (PIBT or uniform random) with their trajectories, on the rollout engine.
 
-``make_rollout(env, steps)`` returns ``run(params, key) -> Rollout``: a ``jax.jit`` of one
-``lax.scan`` over ``steps`` steps of ``vmap(env.step ∘ policy)`` over B environments (B = the
-leading axis of ``keys``). Used by the benchmarks, ``separ eval`` and the tests::
+``baseline_rollout(env, steps)`` returns ``run(params, keys) -> Rollout``: one episode per key
+(:func:`env.rollout.reset_episodes`, so the instances are the ones any other policy gets from
+the same keys), one jitted :func:`env.rollout.make_rollout` scan. Used by ``separ eval``, the
+benchmarks and the tests::
 
-    run = make_rollout(env, steps=256, policy="pibt")
+    run = baseline_rollout(env, steps=256, policy="pibt")
     out = run(env.params, jax.random.split(jax.random.key(0), 8))   # 8 environments
     env.metrics(jax.tree.map(lambda x: x[0], out.final))            # episode metrics, env 0
 
@@ -23,15 +24,17 @@ import jax.numpy as jnp
 from flax import struct
 
 from env.environment import Environment
-from env.types import NUM_ACTIONS, EnvParams, EnvState
+from env.rollout import first_done_step, make_rollout, reset_episodes
+from env.types import EnvState
 from experts import pibt
+from experts.policies import BASELINES, baseline_policy
 
-POLICIES = ("pibt", "random")
+POLICIES = BASELINES
 
 
 @struct.dataclass
 class Rollout:
-    """Result of :func:`make_rollout` for B environments."""
+    """Result of :func:`baseline_rollout` for B environments."""
 
     final: EnvState  # every leaf with a leading [B] axis
     done_step: jax.Array  # [B] int32 first step after which ``done`` held (steps if never)
@@ -42,8 +45,8 @@ class Rollout:
     expert_samples: Optional[pibt.PIBTState] = None  # [T // k, B, N] expert states beside them
 
 
-def make_rollout(env: Environment, steps: int, policy: str = "pibt", params_batched: bool = False,
-                 record: bool = False, sample_every: int = 0):
+def baseline_rollout(env: Environment, steps: int, policy: str = "pibt", params_batched: bool = False,
+                     record: bool = False, sample_every: int = 0):
     """A jitted ``run(params, keys) -> Rollout``.
 
     Args:
@@ -61,56 +64,31 @@ def make_rollout(env: Environment, steps: int, policy: str = "pibt", params_batc
         raise ValueError(f"unknown policy {policy!r} (one of {', '.join(POLICIES)})")
     if sample_every and steps % sample_every:
         raise ValueError(f"sample_every={sample_every} must divide steps={steps}")
-    n = env.num_agents
-    p_axis = 0 if params_batched else None
+    actor = baseline_policy(policy, env.num_agents)
+    axis = 0 if params_batched else None
 
-    def one_reset(params: EnvParams, key):
-        k_env, k_exp, k_run = jax.random.split(key, 3)
-        return env.reset(k_env, params), pibt.init(k_exp, n), k_run
+    def emit(s):
+        out = {"done": s.done, "blocked": jnp.sum(s.info.blocked, axis=-1).astype(jnp.int32)}
+        if record:
+            out.update(positions=s.state.positions, actions=s.actions)
+        if sample_every:
+            out.update(state=s.state, expert=s.policy_state)
+        return out
 
-    def one_step(params: EnvParams, state: EnvState, expert: pibt.PIBTState, key):
-        k_act, k_env = jax.random.split(key)
-        if policy == "pibt":
-            actions, expert = pibt.plan(params, state, expert)
-        else:
-            actions = jax.random.randint(k_act, (n,), 0, NUM_ACTIONS, dtype=jnp.int32)
-        state, _, done, info = env.step(k_env, state, actions, params)
-        return state, expert, actions, done, jnp.sum(info.blocked).astype(jnp.int32)
+    rollout = make_rollout(env, actor, steps, emit=emit, params_axis=axis)
 
     @jax.jit
-    def run(params: EnvParams, keys: jax.Array) -> Rollout:
-        states, experts, run_keys = jax.vmap(one_reset, in_axes=(p_axis, 0))(params, keys)
-        b = keys.shape[0]
-        step_keys = jax.vmap(lambda k: jax.random.split(k, steps))(run_keys)  # [B, T]
-
-        def body(carry, t):
-            states, experts, done_step, blocked = carry
-            before = states.positions
-            states, experts, actions, done, nblocked = jax.vmap(one_step, in_axes=(p_axis, 0, 0, 0))(
-                params, states, experts, step_keys[:, t])
-            done_step = jnp.where(done & (done_step == steps), t + 1, done_step)
-            out = (before, actions) if record else None
-            return (states, experts, done_step, blocked + nblocked), out
-
-        init = (states, experts, jnp.full((b,), steps, jnp.int32), jnp.zeros((b,), jnp.int32))
-        samples = expert_samples = None
-        if sample_every:
-            # Blocks of k steps; each block also emits the state it starts from.
-            def outer(carry, ts):
-                start = (carry[0], carry[1])
-                carry, trace = jax.lax.scan(body, carry, ts)
-                return carry, (start, trace)
-
-            blocks = jnp.arange(steps).reshape(steps // sample_every, sample_every)
-            (states, _, done_step, blocked), ((samples, expert_samples), trace) = jax.lax.scan(outer, init, blocks)
-            if record:
-                trace = jax.tree.map(lambda x: x.reshape(steps, *x.shape[2:]), trace)
-        else:
-            (states, _, done_step, blocked), trace = jax.lax.scan(body, init, jnp.arange(steps))
-        out = Rollout(final=states, done_step=done_step, blocked=blocked, samples=samples, expert_samples=expert_samples)
+    def run(params, keys: jax.Array) -> Rollout:
+        start, run_key = reset_episodes(env, actor, keys, params, axis)
+        final, trace = rollout(None, params, None, start, run_key)
+        out = Rollout(final=final.env, done_step=first_done_step(trace["done"]), blocked=jnp.sum(trace["blocked"], axis=0))
         if record:
-            positions = jnp.concatenate([trace[0], states.positions[None]], axis=0)
-            out = out.replace(positions=positions, actions=trace[1])
+            positions = jnp.concatenate([trace["positions"], final.env.positions[None]], axis=0)
+            out = out.replace(positions=positions, actions=trace["actions"])
+        if sample_every:
+            every = lambda x: x[::sample_every]
+            out = out.replace(samples=jax.tree.map(every, trace["state"]),
+                              expert_samples=jax.tree.map(every, trace["expert"]) if policy == "pibt" else None)
         return out
 
     return run

@@ -100,10 +100,13 @@ def load(path: str, template) -> tuple[Any, dict]:
     restored = []
     for i, (name, want) in enumerate(named):
         got = leaves[str(i)]
-        want = np.asarray(want)
-        if got.shape != want.shape or got.dtype != want.dtype:
+        # The template may hold arrays or shapes only (jax.ShapeDtypeStruct, from jax.eval_shape).
+        if not hasattr(want, "dtype"):
+            want = np.asarray(want)
+        shape, dtype = tuple(want.shape), np.dtype(want.dtype)
+        if got.shape != shape or got.dtype != dtype:
             raise InputError(
-                f"{path}: {name} is {got.dtype}{list(got.shape)} in the checkpoint, {want.dtype}{list(want.shape)} here (another model shape or config?)"
+                f"{path}: {name} is {got.dtype}{list(got.shape)} in the checkpoint, {dtype}{list(shape)} here (another model shape or config?)"
             )
         restored.append(got)
     treedef = jax.tree_util.tree_structure(template)

@@ -2,10 +2,19 @@
 
 One loader serves the CLI and the library: :func:`resolve_config` starts from a preset, applies
 a TOML file (sections = the nested dataclasses), then ``key=value`` overrides with dotted keys
-(``ppo.lr=3e-4``, ``env.agents=16``). Every field is read by the training code; unknown keys,
+(``ppo.lr=3e-4``, ``env.num_agents=16``). Every field is read by the training code; unknown keys,
 wrong types and bad values are one-line :class:`env.errors.InputError` messages naming the key.
 The resolved config is written to the run directory as TOML (:func:`to_toml`), and reloads to
 the identical value.
+
+The ``[env]`` section *is* the environment's own config: :class:`EnvSettings` inherits
+:class:`env.types.EnvConfig`, so every EnvConfig field is a key ``env.FIELD`` (a field added to
+EnvConfig becomes a key with no change here) and is validated by EnvConfig's own checks; the
+training-only keys ``env.map`` and ``env.fov`` are added. ``config.env.env_config()`` is the
+plain EnvConfig the training environment is built with. Old key names stay readable
+(:data:`ALIASES`: ``env.agents`` -> ``env.num_agents``, ``env.episode_steps`` ->
+``env.max_steps``) in ``--set``, TOML files and checkpoint metadata, so run directories written
+before the rename still load and resume; :func:`flatten` and :func:`to_toml` write the new names.
 """
 
 from __future__ import annotations
@@ -13,36 +22,47 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import tomllib
+import types
 import typing
 from typing import Any
 
 from env.errors import InputError
+from env.types import COLLISION_RULES, GOAL_REWARDS, REWARD_MODES, TASKS, EnvConfig
+from separ_jax.model.config import PRESETS as MODEL_PRESETS
 
 
 @dataclasses.dataclass(frozen=True)
-class EnvSettings:
-    """The training environment.
+class EnvSettings(EnvConfig):
+    """The training environment: every :class:`env.types.EnvConfig` field plus the map and FOV.
+
+    The inherited fields (``num_agents``, ``max_steps``, ``task``, ``collision``,
+    ``reward_mode``, ``reward_alpha``, ``goal_reward``, ``step_penalty``,
+    ``collision_penalty``, ``order_rate``, ``initial_orders``, ...) mean what EnvConfig's
+    docstring says and are checked by its ``__post_init__``. Training defaults differ from
+    EnvConfig's where noted below.
 
     Attributes:
-      map: preset name or map file (see :func:`env.maps.load_map`).
-      agents: agents per environment.
-      task: ``mapd`` | ``lmapf`` | ``mapf``.
-      episode_steps: fixed episode length (steps); episodes are truncated, not terminated, there.
-      collision: ``stay`` | ``pogema_soft``.
-      reward_mode: ``individual`` | ``global`` | ``partial``; reward_alpha: α of ``partial``.
-      goal_reward: ``split`` | ``final``.
-      fov: observation side m (odd).
+      num_agents: agents per environment (training default 8, pinned here so the demo does not
+        change if EnvConfig's default does).
+      max_steps: fixed episode length in steps (training default 128); episodes are truncated,
+        not terminated, there.
+      map: preset name or map file (see :func:`env.map_specs.load_map`); training only.
+      fov: observation side m (odd, >= 5); training only (the observer's, not the env's).
     """
 
+    num_agents: int = 8
+    max_steps: int = 128
     map: str = "warehouse_small"
-    agents: int = 8
-    task: str = "mapd"
-    episode_steps: int = 128
-    collision: str = "stay"
-    reward_mode: str = "individual"
-    reward_alpha: float = 0.5
-    goal_reward: str = "split"
     fov: int = 11
+
+    def env_config(self) -> EnvConfig:
+        """The plain :class:`EnvConfig` of these settings (every EnvConfig field, no map/fov).
+
+        Build the training and evaluation environments from this, not from ``self``: an
+        EnvSettings is a different (hashable) value, so it would compile separately and carry
+        keys the environment does not know.
+        """
+        return EnvConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(EnvConfig)})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,20 +142,36 @@ class TrainConfig:
     loss: LossSettings = LossSettings()
 
 
+# Decoding orders of the policy (separ_jax.policy.ORDERS holds the same names; the config keeps
+# its own copy so that reading a config does not import the model and the expert).
+ORDERS = ("index", "random", "priority")
+BC_SOURCES = ("visited", "expert", "both")
+
+# Choice-valued keys. The env's lists are env/types.py's (EnvConfig also checks them itself);
+# the model presets are the model's own.
 CHOICES = {
-    "env.task": ("mapd", "lmapf", "mapf"),
-    "env.collision": ("stay", "pogema_soft"),
-    "env.reward_mode": ("individual", "global", "partial"),
-    "env.goal_reward": ("split", "final"),
-    "loss.bc_source": ("visited", "expert", "both"),
-    "loss.order": ("index", "random", "priority"),
-    "model": ("tiny", "small", "paper"),
+    "env.task": TASKS,
+    "env.collision": COLLISION_RULES,
+    "env.reward_mode": REWARD_MODES,
+    "env.goal_reward": GOAL_REWARDS,
+    "loss.bc_source": BC_SOURCES,
+    "loss.order": ORDERS,
+    "model": tuple(MODEL_PRESETS),
 }
-POSITIVE = {"iterations", "chunk", "num_envs", "rollout_steps", "checkpoint_every", "env.agents",
-            "env.episode_steps", "ppo.epochs", "ppo.minibatches", "ppo.lr", "ppo.huber_delta"}
+# Range checks of the training keys; ``env.*`` values are checked by EnvConfig.__post_init__.
+POSITIVE = {"iterations", "chunk", "num_envs", "rollout_steps", "checkpoint_every",
+            "ppo.epochs", "ppo.minibatches", "ppo.lr", "ppo.huber_delta"}
 NON_NEGATIVE = {"eval_episodes", "devices", "ppo.max_grad_norm", "ppo.clip", "ppo.value_coef", "ppo.entropy_coef",
                 "loss.rl_weight", "loss.bc_weight", "loss.bc_weight_final", "loss.bc_decay_iterations"}
-UNIT = {"ppo.gamma", "ppo.gae_lambda", "env.reward_alpha"}
+UNIT = {"ppo.gamma", "ppo.gae_lambda"}
+
+# Old key -> current key. Accepted wherever a config is read (--set, TOML files, checkpoint
+# metadata), so run directories written before EnvSettings became EnvConfig still load and
+# resume; nothing writes the old names.
+ALIASES = {
+    "env.agents": "env.num_agents",
+    "env.episode_steps": "env.max_steps",
+}
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The CPU demo (the defaults): MAPD with 8 agents on warehouse_small, tiny model, mixed RL + BC;
@@ -143,19 +179,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     "demo": {},
     # A couple of iterations of everything, for checks (< 2 minutes).
     "smoke": {"env.map": "warehouse_tiny", "iterations": 2, "chunk": 1, "num_envs": 2, "rollout_steps": 8, "model": "tiny",
-              "checkpoint_every": 1, "eval_episodes": 1, "env.episode_steps": 16, "env.agents": 4,
+              "checkpoint_every": 1, "eval_episodes": 1, "env.max_steps": 16, "env.num_agents": 4,
               "ppo.epochs": 1, "ppo.minibatches": 1},
     "bc_only": {"loss.rl_weight": 0.0, "loss.bc_weight": 1.0, "loss.bc_weight_final": 1.0},
     "rl_only": {"loss.rl_weight": 1.0, "loss.bc_weight": 0.0, "loss.bc_weight_final": 0.0},
 }
 
 
-def _fields(cls) -> dict[str, dataclasses.Field]:
-    return {f.name: f for f in dataclasses.fields(cls)}
-
-
 def flatten(config) -> dict[str, Any]:
-    """``{"ppo.lr": 5e-4, ...}`` of a (nested) config dataclass."""
+    """``{"ppo.lr": 5e-4, "env.num_agents": 8, ...}`` of a (nested) config dataclass (current key names)."""
     out = {}
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
@@ -166,7 +198,19 @@ def flatten(config) -> dict[str, Any]:
     return out
 
 
-def _coerce(key: str, value: Any, kind: type) -> Any:
+def _value_type(kind: Any) -> Any:
+    """The type a value of annotation ``kind`` is coerced to (``X | None`` -> ``X``)."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return kind
+
+
+def _coerce(key: str, value: Any, kind: Any) -> Any:
+    kind = _value_type(kind)
+    if not isinstance(kind, type):  # a field type this loader has no rule for: passed through
+        return value
     if isinstance(value, str) and kind is not str:
         text = value.strip()
         try:
@@ -206,22 +250,42 @@ def _validate(config: TrainConfig) -> None:
         raise InputError("config: loss.rl_weight and loss.bc_weight are both 0: nothing to learn")
 
 
+def _env_error(error: InputError) -> InputError:
+    """EnvConfig's own message (``env config: FIELD ...``) restated with the key ``env.FIELD``."""
+    message = str(error).removeprefix("env config: ")
+    field = message.split(" ", 1)[0]
+    if field in {f.name for f in dataclasses.fields(EnvSettings)}:
+        return InputError(f"config: env.{message}")
+    return InputError(f"config: env: {message}")
+
+
 def apply_overrides(config: TrainConfig, overrides: dict[str, Any], source: str = "--set") -> TrainConfig:
-    """A copy of ``config`` with dotted-key ``overrides`` applied and validated."""
+    """A copy of ``config`` with dotted-key ``overrides`` applied and validated.
+
+    Keys are the :func:`flatten` names or an old name of :data:`ALIASES`; when one key is given
+    twice (e.g. under its old and its new name) the later one wins, as with repeated ``--set``.
+    """
     flat = flatten(config)
     changes: dict[str, dict[str, Any]] = {}
-    for key, value in overrides.items():
+    for given, value in overrides.items():
+        key = ALIASES.get(given, given)
         if key not in flat:
-            near = difflib.get_close_matches(key, flat, n=1)
-            hint = f" (did you mean {near[0]}?)" if near else ""
-            raise InputError(f"{source}: unknown config key {key!r}{hint}")
+            near = difflib.get_close_matches(given, [*flat, *ALIASES], n=1)
+            hint = f" (did you mean {ALIASES.get(near[0], near[0])}?)" if near else ""
+            raise InputError(f"{source}: unknown config key {given!r}{hint}")
         section, _, name = key.rpartition(".")
         owner = getattr(config, section) if section else config
         kind = typing.get_type_hints(type(owner))[name]
-        changes.setdefault(section, {})[name] = _coerce(key, value, kind)
+        label = key if given == key else f"{key} (given as {given})"
+        changes.setdefault(section, {})[name] = _coerce(label, value, kind)
     top = dict(changes.pop("", {}))
     for section, values in changes.items():
-        top[section] = dataclasses.replace(getattr(config, section), **values)
+        try:
+            top[section] = dataclasses.replace(getattr(config, section), **values)
+        except InputError as e:  # EnvConfig.__post_init__ checks the env keys
+            if section != "env":
+                raise
+            raise _env_error(e) from None
     out = dataclasses.replace(config, **top)
     _validate(out)
     return out
@@ -274,7 +338,7 @@ def resolve_config(preset: str = "demo", config_file: str | None = None, overrid
 
 
 def to_toml(config: TrainConfig) -> str:
-    """The config as TOML (top-level scalars, then one table per section)."""
+    """The config as TOML (top-level scalars, then one table per section; current key names)."""
 
     def fmt(v):
         if isinstance(v, bool):
@@ -297,5 +361,9 @@ def to_toml(config: TrainConfig) -> str:
 
 
 def from_dict(flat: dict[str, Any]) -> TrainConfig:
-    """Rebuild a config from :func:`flatten` output (e.g. a checkpoint's metadata)."""
+    """Rebuild a config from :func:`flatten` output (e.g. a checkpoint's metadata).
+
+    Metadata written before the env keys were renamed (``env.agents``, ``env.episode_steps``)
+    reads through :data:`ALIASES`; keys it lacks (fields added since) take their defaults.
+    """
     return apply_overrides(TrainConfig(), flat, source="checkpoint config")

@@ -55,8 +55,14 @@ def _same_run(a: TrainConfig, b: TrainConfig) -> bool:
     return fa == fb
 
 
+def _compiled_part(config: TrainConfig) -> TrainConfig:
+    """``config`` without the fields only the driver reads (run length, checkpoint and evaluation
+    cadence, the seed of the initial state): two configs equal here compile the same chunk."""
+    return dataclasses.replace(config, iterations=1, checkpoint_every=1, eval_episodes=0, seed=0)
+
+
 def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=print, progress_stream=None,
-                 stop_after: int | None = None) -> RunResult:
+                 stop_after: int | None = None, trainer=None) -> RunResult:
     """Trains ``config`` into ``out_dir``.
 
     Args:
@@ -64,8 +70,11 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
         ``iterations``, which may be raised to extend a run).
       stop_after: stop (with a checkpoint) once this many iterations are done — as if the run
         were killed after that checkpoint; used by tests of resume.
+      trainer: a :class:`separ_jax.train.Trainer` to reuse (and its compiled chunk), built for
+        a config that differs from ``config`` at most in what only the driver reads (see
+        :func:`_compiled_part`); default: a new one.
     """
-    from separ_jax.train import trainer_for
+    from separ_jax.train import Trainer
 
     config_path = os.path.join(out_dir, "config.toml")
     ckpt_path = os.path.join(out_dir, checkpoint.FILENAME)
@@ -74,7 +83,10 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
             raise InputError(f"{out_dir}: --resume but there is no checkpoint in this directory")
     elif os.path.exists(ckpt_path):
         raise InputError(f"{out_dir}: holds a run already (pass --resume to continue it, or another --out)")
-    trainer = trainer_for(config)  # before anything is written: a bad map or device count fails here
+    if trainer is None:
+        trainer = Trainer(config)  # before anything is written: a bad map or device count fails here
+    elif _compiled_part(trainer.config) != _compiled_part(config):
+        raise ValueError("run_training: the trainer was built for another config")
     os.makedirs(out_dir, exist_ok=True)
     metrics = MetricsWriter(os.path.join(out_dir, "metrics.jsonl"))
     runner = trainer.init(jax.random.PRNGKey(config.seed))
@@ -92,7 +104,7 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
     checkpoint.atomic_write_text(config_path, to_toml(config))
 
     total = config.iterations if stop_after is None else min(config.iterations, stop_after)
-    agent_steps_per_it = config.num_envs * config.rollout_steps * config.env.agents
+    agent_steps_per_it = config.num_envs * config.rollout_steps * config.env.num_agents
     progress = Progress(total, unit="it", stream=progress_stream, start=done)
     next_ckpt = (done // config.checkpoint_every + 1) * config.checkpoint_every
     t_start = time.perf_counter()
@@ -132,11 +144,12 @@ def load_policy(path: str):
     The config comes back with ``devices = 1``: a policy trained data-parallel is evaluated on
     one device, also on a machine with fewer devices than it was trained on.
     """
-    from separ_jax.train import trainer_for
+    from separ_jax.train import Trainer
 
     ckpt = os.path.join(path, checkpoint.FILENAME) if os.path.isdir(path) else path
     meta = checkpoint.read_meta(ckpt)
     config = dataclasses.replace(from_dict(meta["config"]), devices=1)
-    template = trainer_for(config).init(jax.random.PRNGKey(0))
+    trainer = Trainer(config)
+    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))  # shapes only: nothing is computed
     runner, meta = checkpoint.load(ckpt, template)
     return config, runner.params

@@ -1,9 +1,13 @@
-"""Evaluating a trained policy (greedy or sampled) on a map: one jitted rollout per setting.
+"""Evaluating a trained policy (greedy or sampled) beside the PIBT expert on the same instances.
+
+Every rollout here is :func:`env.rollout.make_evaluation` (one episode per instance key, no
+auto-reset), so the policy and the expert face the same instances by construction: the same
+keys give the same starts, goals and order streams (:func:`env.rollout.reset_episodes`).
 
 :func:`compare_with_expert` runs ``episodes`` environments in parallel for one episode with
 the policy acting greedily, then sampling (decoding in the order the policy was trained with),
-then with the PIBT expert, all on the same instances, and returns the env's episode metrics
-averaged over episodes plus wall-clock milliseconds per env-step (after compilation).
+then with the PIBT expert, and returns the env's episode metrics averaged over episodes plus
+wall-clock milliseconds per env-step (after compilation).
 """
 
 from __future__ import annotations
@@ -12,65 +16,38 @@ import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from env.environment import Environment
 from env.maps import GridMap
+from env.observation import make_observation_tables
+from env.rollout import make_evaluation
+from experts.policies import PIBTPolicy
 from separ_jax.config import TrainConfig
 from separ_jax.model.api import SeparModel
 from separ_jax.model.config import make_config
-from separ_jax.observe import make_observer
+from separ_jax.policy import SeparPolicy
 
 
-def policy_rollout(config: TrainConfig, env: Environment, greedy: bool, episodes: int):
-    """A jitted ``run(params, env_params, keys [episodes]) -> metrics`` rolling out one episode
-    per key."""
-    from experts import pibt
-    from separ_jax.train import decoding_order
-
+def separ_policy(config: TrainConfig, env: Environment, mode: str) -> SeparPolicy:
+    """The trained network of ``config`` as an evaluation policy (``greedy`` or ``sample``),
+    decoding in the order it was trained with."""
     model = SeparModel(make_config(config.model, fov=config.env.fov))
-    observe = jax.vmap(make_observer(env, config.env.fov), in_axes=(None, 0))
-    n, b, steps = env.num_agents, episodes, env.config.max_steps
-    order_mode = config.loss.order
-
-    @jax.jit
-    def run(params, env_params, keys):
-        # Per-environment keys split as experts.rollout.make_rollout does, so that the policy
-        # and the expert start from the same instances.
-        k_env, k_exp, k_run = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
-        states = jax.vmap(env.reset, in_axes=(0, None))(k_env, env_params)
-        experts = jax.vmap(pibt.init, in_axes=(0, None))(k_exp, n)
-        key = k_run[0]
-        carry = model.initial_carry(b, n)
-        reset = jnp.ones((b, n), bool)
-
-        def body(c, key):
-            states, experts, carry, reset = c
-            k_order, k_act, k_step = jax.random.split(key, 3)
-            obs = observe(env_params, states)
-            order = decoding_order(order_mode, k_order, env_params, states, experts)
-            out = model.act(params, obs, carry, reset, None, order, None if greedy else k_act, greedy=greedy)
-            states, _, _, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k_step, b), states, out.actions, env_params)
-            return (states, experts, out.carry, jnp.zeros_like(reset)), None
-
-        (states, _, _, _), _ = jax.lax.scan(body, (states, experts, carry, reset), jax.random.split(key, steps))
-        return jax.vmap(env.metrics, in_axes=(0, None))(states, env_params)
-
-    return run
+    return SeparPolicy(model, env.num_agents, config.env.fov, order=config.loss.order, mode=mode)
 
 
-def expert_rollout(env: Environment, episodes: int):
-    """A jitted ``run(env_params, keys) -> metrics`` of PIBT driving ``episodes`` envs."""
-    from experts.rollout import make_rollout
+def policy_rollout(config: TrainConfig, env: Environment, greedy: bool, episodes: int | None = None):
+    """A jitted ``run(params, env_params, tables, keys [B]) -> metrics`` of the trained policy:
+    one episode per key, metrics ``[B]`` per name (see :meth:`Environment.metrics`).
+    ``episodes`` is unused (the batch is ``keys``'s length); kept for callers that pass it."""
+    evaluation = make_evaluation(env, separ_policy(config, env, "greedy" if greedy else "sample"))
+    return jax.jit(lambda params, env_params, tables, keys: evaluation(params, env_params, tables, keys)[0])
 
-    rollout = make_rollout(env, env.config.max_steps, "pibt")
 
-    @jax.jit
-    def run(env_params, keys):
-        return jax.vmap(env.metrics, in_axes=(0, None))(rollout(env_params, keys).final, env_params)
-
-    return run
+def expert_rollout(env: Environment, episodes: int | None = None):
+    """A jitted ``run(env_params, keys [B]) -> metrics`` of PIBT, one episode per key."""
+    evaluation = make_evaluation(env, PIBTPolicy(env.num_agents))
+    return jax.jit(lambda env_params, keys: evaluation(None, env_params, None, keys)[0])
 
 
 def _timed(run, *args, steps: int) -> dict:
@@ -88,25 +65,25 @@ def compare_with_expert(config: TrainConfig, params, grid_map: GridMap | None = 
                         collision: str | None = None) -> dict:
     """The policy (greedy and sampled) and the PIBT expert on the same instances.
 
-    Instances are the ``episodes`` env resets of one key (same starts and order streams for all
-    three). Defaults: the training map, agent count, episode length and task. Returns
+    Instances are the ``episodes`` keys of ``seed`` (:func:`env.rollout.reset_episodes`).
+    Defaults: the training map, agent count, episode length and task. Returns
     ``{"greedy": metrics, "sampled": metrics, "expert": metrics, "fraction_of_expert": x}``
     where metrics hold ``throughput, deliveries_per_step, collisions, ms_per_step`` (episode
     means) and x = greedy throughput / expert throughput.
     """
-    from env.maps import load_map
-    from separ_jax.train import env_config_of
+    from env.map_specs import load_map
 
     grid_map = grid_map if grid_map is not None else load_map(config.env.map)
-    env_cfg = dataclasses.replace(env_config_of(config), num_agents=agents or config.env.agents,
-                                  max_steps=steps or config.env.episode_steps, **({"task": task} if task else {}),
+    env_cfg = dataclasses.replace(config.env.env_config(), num_agents=agents or config.env.num_agents,
+                                  max_steps=steps or config.env.max_steps, **({"task": task} if task else {}),
                                   **({"collision": collision} if collision else {}))
     env = Environment(grid_map, env_cfg)
+    tables = make_observation_tables(env)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     report = {
-        "greedy": _timed(policy_rollout(config, env, True, episodes), params, env.params, keys, steps=env_cfg.max_steps),
-        "sampled": _timed(policy_rollout(config, env, False, episodes), params, env.params, keys, steps=env_cfg.max_steps),
-        "expert": _timed(expert_rollout(env, episodes), env.params, keys, steps=env_cfg.max_steps),
+        "greedy": _timed(policy_rollout(config, env, True), params, env.params, tables, keys, steps=env_cfg.max_steps),
+        "sampled": _timed(policy_rollout(config, env, False), params, env.params, tables, keys, steps=env_cfg.max_steps),
+        "expert": _timed(expert_rollout(env), env.params, keys, steps=env_cfg.max_steps),
     }
     expert_tp = report["expert"]["throughput"]
     report["fraction_of_expert"] = report["greedy"]["throughput"] / expert_tp if expert_tp > 0 else 0.0

@@ -59,8 +59,8 @@ def test_expert_mapf_text_reports_success_soc_makespan(capsys, tmp_path):
     [
         (["--map", "no_such_map", "--agents", "4", "--steps", "8"], "no_such_map"),
         (["--map", "warehouse_tiny", "--agents", "500", "--steps", "8"], "500 agents"),
-        (["--map", "warehouse_tiny", "--agents", "0", "--steps", "8"], "num_agents"),
-        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "0"], "max_steps"),
+        (["--map", "warehouse_tiny", "--agents", "0", "--steps", "8"], "--agents: must be a positive integer"),
+        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "0"], "--steps: must be a positive integer"),
         (["--map", "warehouse_tiny", "--agents", "4", "--steps", "8", "--episodes", "0"], "--episodes"),
         (["--policy", "greedy", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "--policy"),
         (["--agents", "4", "--steps", "8"], "--map"),

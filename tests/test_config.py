@@ -1,21 +1,47 @@
-"""Training config: presets, TOML, --set overrides, round trip, one-line errors."""
+"""Training config: presets, TOML, --set overrides, round trip, one-line errors, the env section."""
 
 from __future__ import annotations
 
+import dataclasses
+import subprocess
+import sys
+import tomllib
+
 import pytest
 
+from env import types as env_types
 from env.errors import InputError
-from separ_jax.cli import main
-from separ_jax.config import TrainConfig, flatten, from_dict, load_toml, resolve_config, to_toml
+from env.types import EnvConfig
+from separ_jax.cli import build_parser, main
+from separ_jax.config import (ALIASES, CHOICES, EnvSettings, TrainConfig, flatten, from_dict, load_toml,
+                              resolve_config, to_toml)
+from separ_jax.model.config import PRESETS as MODEL_PRESETS
+
+ENV_FIELDS = [f for f in dataclasses.fields(EnvConfig)]
+
+
+def _other_value(field: dataclasses.Field):
+    """A valid value of an EnvConfig field that differs from the training default (as --set text)."""
+    default = getattr(EnvSettings(), field.name)
+    key = f"env.{field.name}"
+    if key in CHOICES:
+        return next(c for c in CHOICES[key] if c != default)
+    if isinstance(default, bool):
+        return not default
+    if isinstance(default, int):
+        return default + 3
+    if isinstance(default, float):
+        return default / 2 if default else 0.5
+    raise AssertionError(f"no test value for env.{field.name} ({type(default).__name__}): extend _other_value")
 
 
 def test_presets_and_overrides_compose(tmp_path):
     cfg_file = tmp_path / "c.toml"
     cfg_file.write_text('num_envs = 4\n[ppo]\nlr = 0.001\n[env]\nmap = "warehouse_small"\n')
-    cfg = resolve_config("smoke", str(cfg_file), ["ppo.lr=3e-4", "env.agents=6", "loss.order=random"])
+    cfg = resolve_config("smoke", str(cfg_file), ["ppo.lr=3e-4", "env.num_agents=6", "loss.order=random"])
     assert cfg.iterations == 2 and cfg.model == "tiny"  # from the preset
     assert cfg.num_envs == 4 and cfg.env.map == "warehouse_small"  # from the file
-    assert cfg.ppo.lr == 3e-4 and cfg.env.agents == 6 and cfg.loss.order == "random"  # --set wins
+    assert cfg.ppo.lr == 3e-4 and cfg.env.num_agents == 6 and cfg.loss.order == "random"  # --set wins
 
 
 def test_toml_round_trip(tmp_path):
@@ -27,7 +53,86 @@ def test_toml_round_trip(tmp_path):
 
 def test_every_field_is_reachable_by_set():
     flat = flatten(TrainConfig())
-    assert "ppo.lr" in flat and "env.fov" in flat and "loss.bc_source" in flat
+    assert "ppo.lr" in flat and "env.fov" in flat and "loss.bc_source" in flat and "env.map" in flat
+
+
+def test_every_env_config_field_is_a_key(capsys, tmp_path):
+    """Each EnvConfig field is ``env.FIELD``: settable by --set, shown by --print-config, round-tripped."""
+    overrides = {f"env.{f.name}": _other_value(f) for f in ENV_FIELDS}
+    cfg = resolve_config("demo", None, [f"{k}={v}" for k, v in overrides.items()])
+    for key, value in overrides.items():
+        assert getattr(cfg.env, key[4:]) == value, key
+    assert from_dict(flatten(cfg)) == cfg
+    path = tmp_path / "config.toml"
+    path.write_text(to_toml(cfg))
+    assert from_dict(load_toml(str(path))) == cfg
+    assert main(["train", *[a for k, v in overrides.items() for a in ("--set", f"{k}={v}")], "--print-config"]) == 0
+    printed = tomllib.loads(capsys.readouterr().out)["env"]
+    assert set(printed) == {f.name for f in ENV_FIELDS} | {"map", "fov"}
+    for key, value in overrides.items():
+        assert printed[key[4:]] == value, key
+
+
+def test_env_config_of_the_training_config():
+    """``config.env.env_config()`` is the plain EnvConfig; the demo's is the one training always used."""
+    cfg = resolve_config("demo", None, ["env.step_penalty=-0.1", "env.order_rate=0.25", "env.initial_orders=4"])
+    env_cfg = cfg.env.env_config()
+    assert type(env_cfg) is EnvConfig
+    assert dataclasses.asdict(env_cfg) == {f.name: getattr(cfg.env, f.name) for f in ENV_FIELDS}
+    assert (env_cfg.step_penalty, env_cfg.order_rate, env_cfg.initial_orders) == (-0.1, 0.25, 4)
+    assert TrainConfig().env.env_config() == EnvConfig(num_agents=8, max_steps=128)
+    smoke = resolve_config("smoke", None, None).env.env_config()
+    assert (smoke.num_agents, smoke.max_steps) == (4, 16)
+
+
+def test_old_env_key_names_are_aliases(tmp_path):
+    assert ALIASES == {"env.agents": "env.num_agents", "env.episode_steps": "env.max_steps"}
+    cfg = resolve_config("demo", None, ["env.agents=6", "env.episode_steps=40"])
+    assert (cfg.env.num_agents, cfg.env.max_steps) == (6, 40)
+    # A run directory's config.toml from before the rename, and its checkpoint metadata.
+    old = tmp_path / "config.toml"
+    old.write_text('iterations = 3\n[env]\nmap = "warehouse_tiny"\nagents = 4\nepisode_steps = 16\nfov = 11\n')
+    from_file = from_dict(load_toml(str(old)))
+    assert (from_file.env.num_agents, from_file.env.max_steps, from_file.iterations) == (4, 16, 3)
+    meta = {k: v for k, v in flatten(from_file).items() if k not in ("env.num_agents", "env.max_steps")}
+    meta.update({"env.agents": 4, "env.episode_steps": 16})
+    for new_key in ("env.step_penalty", "env.collision_penalty", "env.order_rate", "env.initial_orders"):
+        meta.pop(new_key)  # written before these were keys: their defaults are what training used
+    assert from_dict(meta) == from_file
+    # New names are written; the old ones never are.
+    text = to_toml(from_file)
+    assert "num_agents = 4" in text and "max_steps = 16" in text
+    assert "agents =" not in text.replace("num_agents =", "") and "episode_steps" not in text
+    assert "env.agents" not in flatten(from_file) and "env.episode_steps" not in flatten(from_file)
+
+
+def test_resume_reads_an_old_run_directory(tmp_path, capsys):
+    (tmp_path / "config.toml").write_text('[env]\nagents = 5\nepisode_steps = 24\n')
+    assert main(["train", "--resume", "--out", str(tmp_path), "--print-config"]) == 0
+    printed = tomllib.loads(capsys.readouterr().out)["env"]
+    assert (printed["num_agents"], printed["max_steps"]) == (5, 24)
+
+
+def test_choice_lists_are_the_env_constants():
+    assert CHOICES["env.task"] is env_types.TASKS
+    assert CHOICES["env.collision"] is env_types.COLLISION_RULES
+    assert CHOICES["env.reward_mode"] is env_types.REWARD_MODES
+    assert CHOICES["env.goal_reward"] is env_types.GOAL_REWARDS
+    assert CHOICES["model"] == tuple(MODEL_PRESETS)
+    # The commands' --task/--collision take the same lists.
+    parser = build_parser()
+    commands = next(a for a in parser._actions if a.dest == "command").choices
+    for name in ("demo", "eval", "render"):
+        actions = {a.dest: a for a in commands[name]._actions}
+        assert tuple(actions["task"].choices) == env_types.TASKS, name
+        assert tuple(actions["collision"].choices) == env_types.COLLISION_RULES, name
+
+
+def test_building_the_parser_does_not_import_jax():
+    """The choice lists are read lazily: ``separ --help`` and argument errors stay instant."""
+    code = "import sys; from separ_jax.cli import build_parser; build_parser(); print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
 
 
 @pytest.mark.parametrize(
@@ -35,8 +140,19 @@ def test_every_field_is_reachable_by_set():
     [
         (["ppo.lrr=1"], "unknown config key 'ppo.lrr' (did you mean ppo.lr?)"),
         (["ppo.lr=fast"], "ppo.lr must be float"),
-        (["env.agents=2.5"], "env.agents must be int"),
-        (["env.task=sorting"], "env.task must be one of"),
+        (["env.num_agents=2.5"], "env.num_agents must be int"),
+        (["env.agents=2.5"], "env.num_agents (given as env.agents) must be int"),
+        (["env.agnts=3"], "unknown config key 'env.agnts' (did you mean env.num_agents?)"),
+        # EnvConfig's own checks, restated with the key.
+        (["env.task=sorting"], "config: env.task 'sorting' is not one of mapf, lmapf, mapd"),
+        (["env.collision=bounce"], "config: env.collision 'bounce'"),
+        (["env.num_agents=0"], "config: env.num_agents must be a positive integer"),
+        (["env.agents=0"], "config: env.num_agents must be a positive integer"),
+        (["env.max_steps=-1"], "config: env.max_steps must be a positive integer"),
+        (["env.reward_alpha=1.5"], "config: env.reward_alpha must be in [0, 1]"),
+        (["env.order_rate=-1"], "config: env.order_rate must be >= 0"),
+        (["env.initial_orders=-2"], "config: env.initial_orders must be >= 0"),
+        (["env.step_penalty=cheap"], "env.step_penalty must be float"),
         (["ppo.gamma=1.5"], "ppo.gamma must be in [0, 1]"),
         (["env.fov=10"], "env.fov must be odd"),
         (["num_envs=3"], "divisible by ppo.minibatches"),
@@ -61,7 +177,8 @@ def test_unknown_preset_and_bad_file(tmp_path):
         resolve_config("demo", str(tmp_path / "nope.toml"), None)
 
 
-@pytest.mark.parametrize("argv", [["--set", "ppo.lrr=1"], ["--preset", "nope"], ["--set", "env.fov=4"]])
+@pytest.mark.parametrize("argv", [["--set", "ppo.lrr=1"], ["--preset", "nope"], ["--set", "env.fov=4"],
+                                  ["--set", "env.num_agents=0"], ["--set", "env.reward_mode=selfish"]])
 def test_cli_bad_config_is_one_line_exit_2(capsys, argv):
     status = main(["train", *argv])
     err = capsys.readouterr().err

@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from env.errors import InputError
+from env.map_specs import load_map
 from env.maps import (
     from_array,
-    load_map,
     load_movingai_map,
     load_movingai_scen,
     load_pogema_map,

@@ -23,7 +23,7 @@ SCRIPT = textwrap.dedent(r"""
     from separ_jax.config import resolve_config
     from separ_jax.driver import run_training
     from separ_jax.progress import read_metrics
-    from separ_jax.train import trainer_for
+    from separ_jax.train import Trainer
 
     def max_rel(params_a, params_b):  # largest |a - b| / max|a| over the parameter leaves
         pairs = zip(*(jax.tree.leaves(jax.device_get(p)) for p in (params_a, params_b)))
@@ -33,7 +33,7 @@ SCRIPT = textwrap.dedent(r"""
     base = ["chunk=1", "num_envs=4", "ppo.minibatches=2", "eval_episodes=0", "checkpoint_every=1"]
     runs = {}
     for d in (1, 2):
-        trainer = trainer_for(resolve_config("smoke", None, base + [f"devices={d}"]))  # shared with run_training below
+        trainer = Trainer(resolve_config("smoke", None, base + [f"devices={d}"]))  # shared with run_training below
         runner = trainer.place(trainer.init(jax.random.PRNGKey(0)))
         rows = []
         for _ in range(3):
@@ -45,8 +45,7 @@ SCRIPT = textwrap.dedent(r"""
     out["env_spec"] = str(positions.sharding.spec)
     out["env_shard_rows"] = sorted(s.data.shape[0] for s in positions.addressable_shards)
     out["params_replicated"] = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(runner.params))
-    out["compiles"] = trainer.run_chunk._cache_size()
-    out["traces"] = trainer.traces
+    out["compiles"] = trainer._chunk._cache_size()
     out["param_max_rel"] = max_rel(runs[1][1].params, runs[2][1].params)
     out["metrics"] = [runs[1][2], runs[2][2]]
 
@@ -55,13 +54,13 @@ SCRIPT = textwrap.dedent(r"""
     quiet = lambda *_: None
     devnull = open(os.devnull, "w")
     cfg = lambda d: resolve_config("smoke", None, base + ["iterations=3", f"devices={d}"])
-    straight = run_training(cfg(1), os.path.join(tmp, "straight"), log=quiet, progress_stream=devnull)
-    run_training(cfg(2), os.path.join(tmp, "split"), log=quiet, progress_stream=devnull, stop_after=2)
-    resumed = run_training(cfg(1), os.path.join(tmp, "split"), resume=True, log=quiet, progress_stream=devnull)
+    straight = run_training(cfg(1), os.path.join(tmp, "straight"), log=quiet, progress_stream=devnull, trainer=runs[1][0])
+    run_training(cfg(2), os.path.join(tmp, "split"), log=quiet, progress_stream=devnull, stop_after=2, trainer=runs[2][0])
+    resumed = run_training(cfg(1), os.path.join(tmp, "split"), resume=True, log=quiet, progress_stream=devnull, trainer=runs[1][0])
     out["resume_param_max_rel"] = max_rel(straight.runner.params, resumed.runner.params)
     out["resume_iterations"] = [r["iteration"] for r in read_metrics(os.path.join(tmp, "split", "metrics.jsonl"))]
     run_training(resolve_config("smoke", None, base + ["iterations=1", "devices=2"]), os.path.join(tmp, "two"),
-                 log=quiet, progress_stream=devnull)
+                 log=quiet, progress_stream=devnull, trainer=runs[2][0])
     print("RESULT " + json.dumps(out))
 """)
 
@@ -85,7 +84,7 @@ def test_the_env_batch_is_split_and_parameters_replicated(two_device_run):
 
 
 def test_the_sharded_chunk_compiles_once(two_device_run):
-    assert two_device_run["compiles"] == 1 and two_device_run["traces"] == 1
+    assert two_device_run["compiles"] == 1
 
 
 def test_two_devices_train_like_one(two_device_run):

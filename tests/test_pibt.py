@@ -19,12 +19,13 @@ from hypothesis import strategies as st
 
 from env.analysis import largest_component_mask
 from env.environment import Environment, Instance
-from env.maps import load_map, load_movingai_map, load_pogema_map, make_map, parse_pogema_string
+from env.map_specs import load_map
+from env.maps import load_movingai_map, load_pogema_map, make_map, parse_pogema_string
 from env.types import DOWN, DROPPING, IDLE, LEFT, NOOP, PICKING, RIGHT, UP, EnvConfig, EnvParams
 from env.warehouse import PRESETS
 from experts import pibt
 from experts.batching import pad_map, stack_params
-from experts.rollout import make_rollout
+from experts.rollout import baseline_rollout
 from pibt_reference import ReferencePIBT, next_positions, plan_reference
 
 ROOM = """
@@ -138,7 +139,7 @@ def test_matches_reference_over_whole_episodes(task, n):
     grid = corridor_map() if task == "mapf" else load_map("warehouse_tiny")
     cfg = EnvConfig(num_agents=n, max_steps=steps, task=task, order_rate=0.25 if task == "mapd" else 0.0, initial_orders=4)
     env = Environment(grid, cfg)
-    run = make_rollout(env, steps, record=True, sample_every=1)
+    run = baseline_rollout(env, steps, record=True, sample_every=1)
     out = jax.device_get(run(env.params, jax.random.split(jax.random.key(7), 1)))
     ref = ReferencePIBT.from_params(env.params)
     at = lambda tree, t: jax.tree.map(lambda x: x[t, 0], tree)
@@ -163,7 +164,7 @@ def _random_instance(grid_map, rng, n: int, goals_per_agent: int, name: str) -> 
 def _assert_expert_rollouts_conflict_free(envs, steps: int):
     params = stack_params([e.params for e in envs])
     keys = jax.random.split(jax.random.key(0), len(envs))
-    out = jax.device_get(make_rollout(envs[0], steps, params_batched=True)(params, keys))
+    out = jax.device_get(baseline_rollout(envs[0], steps, params_batched=True)(params, keys))
     for k, env in enumerate(envs):
         assert out.blocked[k] == 0, f"{env.grid_map.name}: {out.blocked[k]} blocked moves"
         assert out.final.collisions[k].sum() == 0

@@ -15,7 +15,7 @@ from separ_jax.cli import main
 from separ_jax.config import resolve_config
 from separ_jax.driver import NonFiniteLoss, load_policy, run_training
 from separ_jax.progress import read_metrics
-from separ_jax.train import trainer_for
+from separ_jax.train import Trainer
 
 SMOKE = ["chunk=1", "iterations=4", "checkpoint_every=1"]
 
@@ -28,72 +28,81 @@ def quiet(_msg):
     pass
 
 
+@pytest.fixture(scope="module")
+def trainer():
+    """One smoke trainer for the module: its chunk compiles once for every run that shares it."""
+    return Trainer(smoke())
+
+
+def train(config, out, trainer, **kw):
+    return run_training(config, str(out), log=quiet, progress_stream=open(os.devnull, "w"), trainer=trainer, **kw)
+
+
 def params_equal(a, b):
     return all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
 
-def test_same_config_and_seed_give_identical_metrics(tmp_path):
-    a = run_training(smoke(), str(tmp_path / "a"), log=quiet, progress_stream=open(os.devnull, "w"), stop_after=2)
-    b = run_training(smoke(), str(tmp_path / "b"), log=quiet, progress_stream=open(os.devnull, "w"), stop_after=2)
+def test_same_config_and_seed_give_identical_metrics(tmp_path, trainer):
+    a = train(smoke(), tmp_path / "a", trainer, stop_after=2)
+    b = train(smoke(), tmp_path / "b", trainer, stop_after=2)
     ma, mb = read_metrics(str(tmp_path / "a" / "metrics.jsonl")), read_metrics(str(tmp_path / "b" / "metrics.jsonl"))
     strip = lambda rows: [{k: v for k, v in r.items() if k != "agent_steps_per_s"} for r in rows]
     assert strip(ma) == strip(mb) and len(ma) == 2
     assert params_equal(a.runner.params, b.runner.params)
-    c = run_training(smoke("seed=1"), str(tmp_path / "c"), log=quiet, progress_stream=open(os.devnull, "w"), stop_after=2)
+    c = train(smoke("seed=1"), tmp_path / "c", trainer, stop_after=2)
     assert not params_equal(a.runner.params, c.runner.params)
 
 
-def test_resume_is_equivalent_to_an_uninterrupted_run(tmp_path):
-    devnull = open(os.devnull, "w")
-    straight = run_training(smoke(), str(tmp_path / "straight"), log=quiet, progress_stream=devnull)
-    run_training(smoke(), str(tmp_path / "split"), log=quiet, progress_stream=devnull, stop_after=2)
+def test_resume_is_equivalent_to_an_uninterrupted_run(tmp_path, trainer):
+    straight = train(smoke(), tmp_path / "straight", trainer)
+    train(smoke(), tmp_path / "split", trainer, stop_after=2)
     # A torn metrics line past the checkpoint (a kill mid-write) must not survive the resume.
     with open(tmp_path / "split" / "metrics.jsonl", "a") as f:
         f.write('{"iteration": 3, "loss": 1.0}\n{"itera')
-    resumed = run_training(smoke(), str(tmp_path / "split"), resume=True, log=quiet, progress_stream=devnull)
+    resumed = train(smoke(), tmp_path / "split", trainer, resume=True)
     assert resumed.iterations == straight.iterations == 4
     assert params_equal(straight.runner.params, resumed.runner.params)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "agent_steps_per_s"} for r in rows]
     assert strip(read_metrics(str(tmp_path / "straight" / "metrics.jsonl"))) == strip(read_metrics(str(tmp_path / "split" / "metrics.jsonl")))
 
 
-def test_ppo_ratio_is_one_on_the_first_minibatch(tmp_path):
-    result = run_training(smoke(), str(tmp_path / "r"), log=quiet, progress_stream=open(os.devnull, "w"), stop_after=2)
+def test_ppo_ratio_is_one_on_the_first_minibatch(tmp_path, trainer):
+    result = train(smoke(), tmp_path / "r", trainer, stop_after=2)
     for row in read_metrics(str(tmp_path / "r" / "metrics.jsonl")):
         # The teacher-forced pass reproduces the rollout's cached decoding up to float32 rounding.
         assert row["ratio_max_dev_first_minibatch"] <= 1e-5
     assert result.iterations == 2
 
 
-def test_each_chunk_compiles_once(tmp_path):
-    config = smoke()
-    trainer = trainer_for(config)
+def test_each_chunk_compiles_once(trainer, monkeypatch):
+    traces = []  # a test-side counter: the iteration body runs in Python only while tracing
+    original = trainer.iteration
+    monkeypatch.setattr(trainer, "iteration", lambda *a: (traces.append(1), original(*a))[1])
     runner = trainer.init(jax.random.PRNGKey(0))
-    before = trainer.traces
+    before = trainer._chunk._cache_size()
     for _ in range(3):
         runner, _ = trainer.run_chunk(runner, 1)
-    assert trainer.traces - before <= 1
+    assert len(traces) <= 1 and trainer._chunk._cache_size() <= before + 1
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     out = str(tmp_path / "nan")
-    devnull = open(os.devnull, "w")
-    run_training(smoke(), out, log=quiet, progress_stream=devnull, stop_after=1)
+    poisoned_trainer = Trainer(smoke())  # its own: the shared one's compiled chunk must stay clean
+    train(smoke(), out, poisoned_trainer, stop_after=1)
     ckpt = os.path.join(out, checkpoint.FILENAME)
     before = open(ckpt, "rb").read()
-    trainer = trainer_for(smoke())
-    original = trainer.iteration
+    original = poisoned_trainer.iteration
 
-    def poisoned(runner):
-        runner, metrics = original(runner)
+    def poisoned(runner, *args):
+        runner, metrics = original(runner, *args)
         metrics["nonfinite"] = metrics["nonfinite"] | (runner.iteration >= 2)
         return runner, metrics
 
-    monkeypatch.setattr(trainer, "iteration", poisoned)
+    monkeypatch.setattr(poisoned_trainer, "iteration", poisoned)
     # A fresh function object: jit would otherwise reuse the compiled, unpoisoned chunk.
-    monkeypatch.setattr(trainer, "run_chunk", jax.jit(lambda r, n: trainer._run_chunk(r, n), static_argnums=1))
+    monkeypatch.setattr(poisoned_trainer, "_chunk", jax.jit(lambda *a: poisoned_trainer._run_chunk(*a), static_argnums=3))
     with pytest.raises(NonFiniteLoss, match="iteration 2"):
-        run_training(smoke(), out, resume=True, log=quiet, progress_stream=devnull)
+        train(smoke(), out, poisoned_trainer, resume=True)
     assert open(ckpt, "rb").read() == before
     assert [r["iteration"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
 
@@ -104,12 +113,12 @@ def test_real_non_finite_updates_are_refused(tmp_path):
         run_training(smoke("ppo.lr=inf"), str(tmp_path / "inf"), log=quiet, progress_stream=open(os.devnull, "w"))
 
 
-def test_checkpoint_of_another_shape_and_corrupt_files(tmp_path):
+def test_checkpoint_of_another_shape_and_corrupt_files(tmp_path, trainer):
     out = str(tmp_path / "run")
-    run_training(smoke(), out, log=quiet, progress_stream=open(os.devnull, "w"), stop_after=1)
+    train(smoke(), out, trainer, stop_after=1)
     config, params = load_policy(out)
     assert config.model == "tiny"
-    template = trainer_for(smoke()).init(jax.random.PRNGKey(0))
+    template = trainer.init(jax.random.PRNGKey(0))
     # A model of another width: one parameter of a different shape is enough to be refused.
     leaves, treedef = jax.tree_util.tree_flatten(template)
     leaves[0] = np.zeros((*np.shape(leaves[0])[:-1], np.shape(leaves[0])[-1] + 1), np.asarray(leaves[0]).dtype)
@@ -131,10 +140,10 @@ def test_cli_refuses_to_overwrite_a_run_and_resume_needs_one(capsys, tmp_path):
     assert "not a run directory" in capsys.readouterr().err
 
 
-def test_policy_and_expert_are_evaluated_on_the_same_instances(tmp_path):
+def test_policy_and_expert_are_evaluated_on_the_same_instances(tmp_path, trainer):
     from separ_jax.evaluate import compare_with_expert
 
-    run_training(smoke(), str(tmp_path / "e"), log=quiet, progress_stream=open(os.devnull, "w"), stop_after=1)
+    train(smoke(), tmp_path / "e", trainer, stop_after=1)
     config, params = load_policy(str(tmp_path / "e"))
     report = compare_with_expert(config, params, steps=12, episodes=2, seed=3)
     assert set(report) >= {"greedy", "sampled", "expert", "fraction_of_expert", "instances"}
@@ -145,11 +154,11 @@ def test_policy_and_expert_are_evaluated_on_the_same_instances(tmp_path):
     assert report["fraction_of_expert"] == pytest.approx(report["greedy"]["throughput"] / report["expert"]["throughput"])
 
 
-def test_cli_eval_of_a_checkpoint(capsys, tmp_path):
+def test_cli_eval_of_a_checkpoint(capsys, tmp_path, trainer):
     import json
 
     out = str(tmp_path / "run")
-    run_training(smoke(), out, log=quiet, progress_stream=open(os.devnull, "w"), stop_after=1)
+    train(smoke(), out, trainer, stop_after=1)
     status = main(["eval", "--checkpoint", out, "--map", "warehouse_tiny", "--agents", "3", "--steps", "10", "--json"])
     report = json.loads(capsys.readouterr().out)
     assert status == 0 and report["expert"]["collisions"] == 0
@@ -160,10 +169,10 @@ def test_cli_eval_of_a_checkpoint(capsys, tmp_path):
 
 def test_decoding_orders_are_permutations_and_priority_is_the_experts():
     from env.environment import Environment
-    from env.maps import load_map
+    from env.map_specs import load_map
     from env.types import EnvConfig
     from experts import pibt
-    from separ_jax.train import decoding_order
+    from separ_jax.policy import decoding_order
 
     env = Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=5))
     states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
@@ -184,12 +193,12 @@ def test_training_flops_agree_with_xla_cost_analysis():
     from separ_jax.model.flops import training_flops_per_agent_step
 
     config = smoke("rollout_steps=1", "num_envs=2", "ppo.minibatches=1")
-    trainer = trainer_for(config)
+    trainer = Trainer(config)
     runner = trainer.init(jax.random.PRNGKey(0))
-    _, traj = trainer._rollout(runner.params, runner.policy, runner.key, "policy")
-    b, n = config.num_envs, config.env.agents
-    batch = (traj, runner.policy.carry, np.ones((1, b), np.float32), np.zeros((1, b, n), np.float32), None)
-    grad = jax.value_and_grad(trainer._loss, has_aux=True)
+    _, traj = trainer.rollout(runner.params, trainer.env.params, trainer.tables, runner.policy, runner.key)
+    b, n = config.num_envs, config.env.num_agents
+    batch = (traj, runner.policy.policy.carry, np.ones((1, b), np.float32), np.zeros((1, b, n), np.float32), None)
+    grad = jax.value_and_grad(trainer.loss, has_aux=True)
     cost = jax.jit(grad).lower(runner.params, batch, 1.0).compile().cost_analysis()
     xla = (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"] / (b * n)
     ours = training_flops_per_agent_step(make_config(config.model, fov=config.env.fov), n, 1, epochs=1)

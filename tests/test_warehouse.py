@@ -200,7 +200,7 @@ def test_too_many_stations_is_an_input_error():
 
 
 def test_load_map_resolves_presets():
-    from env.maps import load_map
+    from env.map_specs import load_map
 
     m = load_map("warehouse_tiny")
     assert m.name == "warehouse_tiny"

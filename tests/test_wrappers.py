@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from env.environment import Environment
-from env.maps import load_map
+from env.map_specs import load_map
 from env.observation import make_observation_tables, observe
 from env.types import EnvConfig
 from env.wrappers import ObservationWrapper

@@ -11,20 +11,18 @@ import argparse
 import json
 import time
 
+from separ_jax.commands.env_args import add_env_arguments, check_env_args, env_config_from_args
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="run the environment with random actions and print throughput",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--map", default="warehouse_small", help="preset name, map file, or FILE.yaml:NAME (default: %(default)s)")
-    p.add_argument("--agents", type=int, default=64, help="agents per environment (default: %(default)s)")
-    p.add_argument("--steps", type=int, default=256, help="steps per episode (default: %(default)s)")
+    add_env_arguments(p, map_default="warehouse_small", agents_default=64, steps_default=256,
+                      seed_help="PRNG seed of starts, goals, orders and the random actions")
     p.add_argument("--batch", type=int, default=16, help="environments run in parallel (default: %(default)s)")
-    p.add_argument("--task", choices=("mapf", "lmapf", "mapd"), default="mapd")
-    p.add_argument("--collision", choices=("stay", "pogema_soft"), default="stay")
     p.add_argument("--orders", metavar="CSV", help="MAPD order file (pickup_row,pickup_col,drop_row,drop_col[,release])")
     p.add_argument("--scenario", metavar="YAML", help="POGEMA *-scenarios.yaml to take starts and goals from")
     p.add_argument("--scenario-map", metavar="NAME", help="map name of the scenario entry (its maps.yaml sits beside it)")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
@@ -35,14 +33,13 @@ def run(args: argparse.Namespace) -> int:
 
     from env.environment import Environment
     from env.errors import InputError
-    from env.maps import load_map
+    from env.map_specs import load_map
     from env.orders import load_orders_csv
     from env.scenarios import pogema_instance
-    from env.types import EnvConfig
 
-    for name in ("agents", "steps", "batch"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name}: must be a positive integer, got {getattr(args, name)}")
+    check_env_args(args)  # before the scenario, which reads --agents
+    if args.batch < 1:
+        raise InputError(f"--batch: must be a positive integer, got {args.batch}")
     instance = None
     if args.scenario:
         if not args.scenario_map:
@@ -51,23 +48,16 @@ def run(args: argparse.Namespace) -> int:
     else:
         grid_map = load_map(args.map)
     orders = load_orders_csv(args.orders, grid_map) if args.orders else None
-    config = EnvConfig(num_agents=args.agents, max_steps=args.steps, task=args.task, collision=args.collision)
+    config = env_config_from_args(args)
     env = Environment(grid_map, config, instance=instance, orders=orders, distances=False)
 
-    @jax.jit
-    def rollout(params, key):
-        k_reset, key = jax.random.split(key)
-        states = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, args.batch), params)
+    from env.rollout import make_evaluation
+    from experts.policies import RandomPolicy
 
-        def body(carry, _):
-            states, key = carry
-            key, k_act, k_step = jax.random.split(key, 3)
-            actions = jax.random.randint(k_act, (args.batch, args.agents), 0, 5)
-            states, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(jax.random.split(k_step, args.batch), states, actions, params)
-            return (states, key), None
+    evaluation = make_evaluation(env, RandomPolicy(env.num_agents), args.steps)
 
-        (states, _), _ = jax.lax.scan(body, (states, key), None, length=args.steps)
-        return jax.vmap(env.metrics, in_axes=(0, None))(states, params)
+    def rollout(params, key):  # the batch's instances are the episode keys of one key
+        return evaluation(None, params, None, jax.random.split(key, args.batch))[0]
 
     key = jax.random.key(args.seed)
     t0 = time.perf_counter()

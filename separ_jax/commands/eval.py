@@ -3,12 +3,13 @@
     separ eval --policy expert --map warehouse_small --agents 64 --steps 256 [--task mapd]
                [--collision stay] [--seed 0] [--episodes 1] [--json]
 
-Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`) and ``random`` (uniform over
-the five actions, a floor). A trained policy will be selected with ``--checkpoint DIR``, which
-joins ``--policy`` in one mutually exclusive group (see :func:`register`).
+Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`), ``random`` (uniform over the
+five actions, a floor), or a trained policy with ``--checkpoint DIR|FILE`` (greedy and sampled,
+beside the expert on the same instances: :func:`separ_jax.evaluate.compare_with_expert`);
+``--policy`` and ``--checkpoint`` exclude each other.
 
-Reported (means over ``--episodes`` environments rolled out in parallel, one jitted
-``lax.scan`` of ``vmap(env.step ∘ policy)``): ``throughput`` (goals reached per step; MAPD
+Reported (means over ``--episodes`` environments rolled out in parallel, one episode each on
+the instances of ``--seed``: one jitted rollout of :mod:`env.rollout`): ``throughput`` (goals reached per step; MAPD
 counts pickups and drop-offs), ``deliveries_per_step``, ``collisions`` (blocked moves per
 episode), ``ms_per_step`` (wall-clock milliseconds per environment step after compilation:
 rollout time / (steps × episodes)), and for ``mapf`` ``success`` (fraction of episodes with
@@ -19,35 +20,33 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
+
+from separ_jax.commands.env_args import add_env_arguments, check_env_args, env_config_from_args
+
+if TYPE_CHECKING:
+    from env.types import EnvConfig
 
 POLICIES = ("expert", "random")
-TASKS = ("mapd", "lmapf", "mapf")
-COLLISIONS = ("stay", "pogema_soft")
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "eval",
         help="evaluate a policy (the PIBT expert, random) on a map",
-        description=("Roll out a policy (the PIBT expert or uniform random) on a map and report "
+        description=("Roll out a policy (the PIBT expert, uniform random, or a trained checkpoint) on a map and report "
                      "throughput, deliveries per step, collisions and ms per env-step; for mapf also "
                      "success, sum of costs and makespan."),
     )
-    # The policy source: a named baseline now; a trained checkpoint (--checkpoint DIR) will be
-    # added to this group, so the two can never be given together.
+    # The policy source: a named baseline or a trained checkpoint, never both.
     source = p.add_mutually_exclusive_group()
     source.add_argument("--policy", choices=POLICIES, default=None,
                         help="a baseline policy: expert (PIBT) or random (default: expert)")
     source.add_argument("--checkpoint", metavar="DIR|FILE",
                         help="a trained policy (run directory or checkpoint file): evaluated greedy and "
                              "sampled, beside the expert, on the same instances")
-    p.add_argument("--map", required=True, metavar="MAP",
-                   help="a warehouse preset name, a MovingAI .map file, a grid .txt file, FILE.yaml:NAME or a .npy array")
-    p.add_argument("--agents", type=int, required=True, metavar="N", help="number of agents")
-    p.add_argument("--steps", type=int, required=True, metavar="T", help="steps per episode")
-    p.add_argument("--task", choices=TASKS, default="mapd", help="task mode (default: %(default)s)")
-    p.add_argument("--collision", choices=COLLISIONS, default="stay", help="collision rule (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="PRNG seed of starts, goals and orders (default: 0)")
+    add_env_arguments(p, map_default=None, agents_default=None, steps_default=None,
+                      seed_help="PRNG seed of starts, goals and orders")
     p.add_argument("--episodes", type=int, default=1, metavar="B", help="episodes run in parallel (default: 1)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(run=run)
@@ -58,11 +57,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise InputError(f"--episodes must be a positive integer, got {args.episodes}")
+    check_env_args(args)
     if args.checkpoint:
         return _run_checkpoint(args)
     policy = args.policy or "expert"
-    report = evaluate_baseline(policy, args.map, args.agents, args.steps, args.task, args.collision,
-                               args.seed, args.episodes)
+    report = evaluate_baseline(policy, args.map, env_config_from_args(args), args.seed, args.episodes)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -88,12 +87,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def evaluate_baseline(policy: str, map_spec: str, agents: int, steps: int, task: str = "mapd",
-                      collision: str = "stay", seed: int = 0, episodes: int = 1) -> dict:
+def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int = 0, episodes: int = 1) -> dict:
     """Rolls out a baseline policy and returns the report (see the module docstring).
 
+    Args:
+      policy: ``expert`` or ``random``. map_spec: a map spec (see ``env.map_specs.load_map``).
+      config: the :class:`env.types.EnvConfig` of the episodes (agents N, steps T, task, ...).
+      seed: PRNG seed of the instances. episodes: B episodes run in parallel.
     Raises:
-      InputError: bad map, agent count, step count, or a task the map cannot host.
+      InputError: bad map, or a task the map cannot host (e.g. more agents than free cells).
     """
     import time
 
@@ -101,13 +103,13 @@ def evaluate_baseline(policy: str, map_spec: str, agents: int, steps: int, task:
     import numpy as np
 
     from env.environment import Environment
-    from env.maps import load_map
-    from env.types import EnvConfig
-    from experts.rollout import make_rollout
+    from env.map_specs import load_map
+    from experts.rollout import baseline_rollout
 
+    agents, steps, task, collision = config.num_agents, config.max_steps, config.task, config.collision
     grid_map = load_map(map_spec)
-    env = Environment(grid_map, EnvConfig(num_agents=agents, max_steps=steps, task=task, collision=collision))
-    run = make_rollout(env, steps, policy="pibt" if policy == "expert" else policy)
+    env = Environment(grid_map, config)
+    run = baseline_rollout(env, steps, policy="pibt" if policy == "expert" else policy)
     keys = jax.random.split(jax.random.key(seed), episodes)
     t0 = time.perf_counter()
     jax.block_until_ready(run(env.params, keys))  # compile (and one warm run)
@@ -137,14 +139,11 @@ def evaluate_baseline(policy: str, map_spec: str, agents: int, steps: int, task:
 
 def _run_checkpoint(args: argparse.Namespace) -> int:
     """``--checkpoint``: the trained policy (greedy, sampled) and the expert on the same instances."""
-    from env.errors import InputError
-    from env.maps import load_map
+    from env.map_specs import load_map
     from separ_jax.driver import load_policy
     from separ_jax.evaluate import compare_with_expert
 
-    for name in ("agents", "steps"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    check_env_args(args)
     config, params = load_policy(args.checkpoint)
     report = compare_with_expert(config, params, grid_map=load_map(args.map), agents=args.agents, steps=args.steps,
                                  episodes=args.episodes, seed=args.seed, task=args.task, collision=args.collision)

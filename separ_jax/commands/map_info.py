@@ -27,7 +27,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from env.analysis import map_stats
-    from env.maps import load_map
+    from env.map_specs import load_map
 
     grid_map = load_map(args.map)
     stats = map_stats(grid_map)

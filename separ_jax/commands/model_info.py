@@ -10,14 +10,22 @@ from __future__ import annotations
 import argparse
 import json
 
+from separ_jax.commands.env_args import LazyChoices
+
+
+def _preset_names():
+    from separ_jax.model.config import PRESETS
+
+    return tuple(PRESETS)
+
 
 def register(subparsers) -> None:
     # No model import here: ``separ --help`` must not pay for importing jax.
     p = subparsers.add_parser("model-info",
                               help="print parameter counts and FLOPs of a model preset",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="paper",
-                   help="model preset: tiny, small or paper (default: %(default)s)")
+    preset = p.add_argument("--preset", default="paper", help="model preset: %(presets)s (default: %(default)s)")
+    preset.presets = LazyChoices(_preset_names)  # read when the help is formatted (the model imports jax)
     p.add_argument("--fov", type=int, default=None,
                    help="field of view m (odd, >= 5; default: the preset's)")
     p.add_argument("--agents", type=int, default=64,

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import os
 
+from separ_jax.commands.env_args import add_env_arguments, check_env_args, env_config_from_args
+
 POLICIES = ("random", "expert")
 FORMATS = (".gif", ".png")
 
@@ -18,15 +20,11 @@ FORMATS = (".gif", ".png")
 def register(subparsers) -> None:
     p = subparsers.add_parser("render", help="roll out a policy and write a GIF or PNG of it",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--map", default="warehouse_small", help="preset name, map file, or FILE.yaml:NAME (default: %(default)s)")
-    p.add_argument("--agents", type=int, default=8, help="agents (default: %(default)s)")
+    add_env_arguments(p, map_default="warehouse_small", agents_default=8, steps_default=32, steps_help="steps to roll out",
+                      seed_help="PRNG seed of starts, goals, orders and the random actions")
     p.add_argument("--policy", choices=POLICIES, default="random",
                    help="random actions, or the PIBT expert (experts/pibt.py) (default: %(default)s)")
-    p.add_argument("--steps", type=int, default=32, help="steps to roll out (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="FILE", help="output image: FILE.gif (animation) or FILE.png (final state)")
-    p.add_argument("--task", choices=("mapd", "lmapf", "mapf"), default="mapd")
-    p.add_argument("--collision", choices=("stay", "pogema_soft"), default="stay")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fov", type=int, default=None, metavar="M", help="outline agent 0's M x M field of view (odd, >= 3)")
     p.add_argument("--cell", type=int, default=None, metavar="PX", help="pixels per cell (default: about 800 px on the long side)")
     p.add_argument("--trail", type=int, default=8, metavar="STEPS", help="GIF: trail length in steps (default: %(default)s)")
@@ -46,9 +44,7 @@ def _check_args(args: argparse.Namespace) -> str:
     folder = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(folder):
         raise InputError(f"--out {args.out}: the folder {folder} does not exist")
-    for name in ("agents", "steps"):
-        if getattr(args, name) < 1:
-            raise InputError(f"--{name}: must be a positive integer, got {getattr(args, name)}")
+    check_env_args(args)
     if args.trail < 0:
         raise InputError(f"--trail: must be >= 0, got {args.trail}")
     if args.fps <= 0:
@@ -66,21 +62,11 @@ def _check_args(args: argparse.Namespace) -> str:
     return ext
 
 
-def _expert():
-    """The expert's ``(init, plan)``; an InputError when experts/pibt.py is not usable."""
-    from env.errors import InputError
-
-    try:
-        from experts import pibt
-    except ImportError as e:
-        raise InputError(f"--policy expert: the PIBT expert (experts/pibt.py) cannot be imported ({e})") from None
-    if not (hasattr(pibt, "init") and hasattr(pibt, "plan")):
-        raise InputError("--policy expert: experts/pibt.py has no init/plan API yet")
-    return pibt.init, pibt.plan
-
-
 def rollout_states(env, policy: str, steps: int, key):
     """Rolls out ``policy`` for ``steps`` steps from ``env.reset``; every state is kept.
+
+    One episode of the rollout engine (:mod:`env.rollout`) on the instance of ``key``, the same
+    instance ``separ eval`` plays for that key.
 
     Args:
       env: :class:`env.environment.Environment` (built with distances for ``expert``).
@@ -91,29 +77,18 @@ def rollout_states(env, policy: str, steps: int, key):
     import jax
     import jax.numpy as jnp
 
-    n = env.num_agents
-    plan = None
-    if policy == "expert":
-        init, plan = _expert()
+    from env.rollout import make_rollout, reset_episodes
+    from experts.policies import baseline_policy
+
+    actor = baseline_policy(policy, env.num_agents)
+    rollout = make_rollout(env, actor, steps, emit=lambda s: s.state)
 
     @jax.jit
     def run(params, key):
-        k_reset, k_expert, key = jax.random.split(key, 3)
-        state = env.reset(k_reset, params)
-        expert_state = init(k_expert, n) if plan is not None else None
-
-        def body(carry, _):
-            state, expert_state, key = carry
-            key, k_act, k_step = jax.random.split(key, 3)
-            if plan is not None:
-                actions, expert_state = plan(params, state, expert_state)
-            else:
-                actions = jax.random.randint(k_act, (n,), 0, 5)
-            state, *_ = env.step(k_step, state, actions, params)
-            return (state, expert_state, key), state
-
-        _, states = jax.lax.scan(body, (state, expert_state, key), None, length=steps)
-        return jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), state, states)
+        start, run_key = reset_episodes(env, actor, key[None], params)
+        final, states = rollout(None, params, None, start, run_key)
+        every = jax.tree.map(lambda before, last: jnp.concatenate([before[:, 0], last], axis=0), states, final.env)
+        return every
 
     return run(env.params, key)
 
@@ -125,11 +100,10 @@ def run(args: argparse.Namespace) -> int:
 
     from env import render
     from env.environment import Environment
-    from env.maps import load_map
-    from env.types import EnvConfig
+    from env.map_specs import load_map
 
     grid_map = load_map(args.map)
-    config = EnvConfig(num_agents=args.agents, max_steps=max(args.steps, 1), task=args.task, collision=args.collision)
+    config = env_config_from_args(args)
     env = Environment(grid_map, config, distances=args.policy == "expert")
     states = rollout_states(env, args.policy, args.steps, jax.random.key(args.seed))
     if ext == ".gif":

@@ -4,9 +4,11 @@ With no arguments (and as the bare ``separ``) it runs the CPU demo (preset ``dem
 8 agents on ``warehouse_small``, the tiny model, mixed RL + BC, 120 iterations; about 5 minutes on
 a 2-core CPU) into ``runs/demo-<time>`` and ends with the greedy policy against the PIBT expert
 on the same instances. The config is a preset, then an optional TOML file,
-then ``--set key=value`` overrides with dotted keys (``--set ppo.lr=3e-4 --set env.agents=16``);
-``separ train --print-config`` shows every key. ``--resume`` continues the run in ``--out``
-from its last checkpoint with the run's own config (``--set iterations=N`` may extend it).
+then ``--set key=value`` overrides with dotted keys (``--set ppo.lr=3e-4 --set env.num_agents=16``);
+``separ train --print-config`` shows every key (every :class:`env.types.EnvConfig` field is an
+``env.`` key; the old names ``env.agents`` and ``env.episode_steps`` are still accepted).
+``--resume`` continues the run in ``--out`` from its last checkpoint with the run's own config
+(``--set iterations=N`` may extend it).
 """
 
 from __future__ import annotations
@@ -17,13 +19,22 @@ import os
 import sys
 import time
 
+from separ_jax.commands.env_args import LazyChoices
 
-def register(subparsers) -> None:
+
+def _preset_names():
     from separ_jax.config import PRESETS
 
+    return tuple(PRESETS)
+
+
+def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a policy (the default command: a CPU demo)",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="demo", help=f"one of {', '.join(PRESETS)} (default: %(default)s)")
+    preset = p.add_argument("--preset", default="demo", help="one of %(presets)s (default: %(default)s)")
+    # Read when the help is formatted: separ_jax.config imports env.types and so jax (about 2 s),
+    # which `separ --help` and argument errors should not wait for.
+    preset.presets = LazyChoices(_preset_names)
     p.add_argument("--config", metavar="FILE.toml", help="TOML file applied over the preset")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], help="override one config key (repeatable)")
     p.add_argument("--out", metavar="DIR", help="run directory (default: runs/<preset>-<time>)")
@@ -55,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from separ_jax.driver import NonFiniteLoss, run_training
 
     print(f"separ train: {config.iterations} iterations of {config.num_envs} envs x {config.rollout_steps} steps, "
-          f"{config.env.agents} agents on {config.env.map} ({config.env.task}), model {config.model} -> {out}", file=sys.stderr)
+          f"{config.env.num_agents} agents on {config.env.map} ({config.env.task}), model {config.model} -> {out}", file=sys.stderr)
     try:
         result = run_training(config, out, resume=args.resume, log=lambda m: print(m, file=sys.stderr))
     except NonFiniteLoss as e:

@@ -46,14 +46,14 @@ from separ_jax.model.types import (
 
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
-def _init(model: "SeparModel", key: jax.Array, n_agents: int) -> dict:
+def _init(model: "SeparModel", key: jax.Array, num_agents: int) -> dict:
     # Jitted because eager flax init dispatches (and compiles) every orthogonal QR on its own:
     # ~4x slower than one compiled program.
     cfg = model.config
-    obs = jnp.zeros((1, n_agents, cfg.obs_channels, cfg.fov, cfg.fov), jnp.float32)
-    mask = jnp.ones((1, n_agents), bool)
-    tokens = jnp.zeros((1, n_agents), jnp.int32)
-    return model.network.init(key, obs, model.initial_carry(1, n_agents), ~mask, mask, tokens)
+    obs = jnp.zeros((1, num_agents, cfg.obs_channels, cfg.fov, cfg.fov), jnp.float32)
+    mask = jnp.ones((1, num_agents), bool)
+    tokens = jnp.zeros((1, num_agents), jnp.int32)
+    return model.network.init(key, obs, model.initial_carry(1, num_agents), ~mask, mask, tokens)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,17 +67,17 @@ class SeparModel:
         object.__setattr__(self, "network", SeparNetwork(self.config))
 
     # ----------------------------------------------------------------------------- setup
-    def init(self, key: jax.Array, n_agents: int = 2) -> dict:
+    def init(self, key: jax.Array, num_agents: int = 2) -> dict:
         """Fresh parameters ``{"params": {"features", "encoder", "decoder"}}``.
 
-        Parameter shapes do not depend on ``n_agents`` (or the batch): one set serves every
+        Parameter shapes do not depend on ``num_agents`` (or the batch): one set serves every
         agent count.
         """
-        return _init(self, key, n_agents)
+        return _init(self, key, num_agents)
 
-    def initial_carry(self, batch: int, n_agents: int) -> LSTMCarry:
+    def initial_carry(self, batch: int, num_agents: int) -> LSTMCarry:
         """Zero LSTM carry ``[B, N, L]``."""
-        zeros = jnp.zeros((batch, n_agents, self.config.lstm_dim), jnp.float32)
+        zeros = jnp.zeros((batch, num_agents, self.config.lstm_dim), jnp.float32)
         return LSTMCarry(h=zeros, c=zeros)
 
     # ----------------------------------------------------------------- feature extractor
@@ -178,6 +178,18 @@ class SeparModel:
         Returns:
           :class:`EvalOutput` with ``[T, B, N(, A)]`` fields and the carry after step T-1.
         """
+        return self.evaluate_sequence_many(params, obs, carry, reset, agent_mask, order, (actions,))[0]
+
+    def evaluate_sequence_many(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
+                               agent_mask: jax.Array | None, order: jax.Array | None,
+                               action_sets: tuple) -> tuple[EvalOutput, ...]:
+        """:meth:`evaluate_sequence` for several joint actions of the same trajectory at once.
+
+        The feature extractor and the encoder run once; the teacher-forced decoder runs once per
+        entry of ``action_sets`` (each ``[T, B, N]``, e.g. the executed actions for PPO and the
+        expert's labels for behaviour cloning). Returns one :class:`EvalOutput` per entry (the
+        values and carry are the same in all).
+        """
         t, b, n = obs.shape[:3]
         f = self.features_sequence(params, obs, carry, reset)
         mask = jnp.ones((t, b, n), bool) if agent_mask is None else jnp.broadcast_to(
@@ -186,10 +198,13 @@ class SeparModel:
         flat = lambda x: x.reshape((t * b, *x.shape[2:]))
         mask_f = flat(mask)
         rep, values = self.network.apply(params, flat(f.z), mask_f, method=SeparNetwork.encode)
-        dec = decode_teacher_forced(self.network, params, rep, mask_f, order, flat(actions))
         unflat = lambda x: x.reshape((t, b, *x.shape[1:]))
-        return EvalOutput(log_probs=unflat(dec.log_probs), entropy=unflat(dec.entropy),
-                          values=unflat(values), logits=unflat(dec.logits), carry=f.carry)
+        outs = []
+        for actions in action_sets:  # a static handful of action sets, not agents
+            dec = decode_teacher_forced(self.network, params, rep, mask_f, order, flat(actions))
+            outs.append(EvalOutput(log_probs=unflat(dec.log_probs), entropy=unflat(dec.entropy),
+                                   values=unflat(values), logits=unflat(dec.logits), carry=f.carry))
+        return tuple(outs)
 
     # ------------------------------------------------------------------- decoder only
     def decode(self, params, obs_rep: jax.Array, agent_mask: jax.Array, order: jax.Array,

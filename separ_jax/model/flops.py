@@ -35,7 +35,7 @@ from separ_jax.model.config import ModelConfig
 class FlopsBreakdown:
     """FLOPs per agent per step (see the module docstring for what is counted)."""
 
-    n_agents: int  # N used for the attention terms
+    num_agents: int  # N used for the attention terms
     features: int  # CNN + FC + LSTM (independent of N)
     encoder: int  # obs embedding, N-agent self-attention blocks, value head
     decoder: int  # model count: causal attention over (N+1)/2 positions on average
@@ -69,10 +69,10 @@ def _attention(keys: float, d: int) -> float:
     return 4.0 * keys * d  # QK^T and weights·V for one query
 
 
-def encoder_flops(cfg: ModelConfig, n_agents: int) -> int:
-    """FLOPs of the MAT encoder per agent-step with ``n_agents`` agents."""
+def encoder_flops(cfg: ModelConfig, num_agents: int) -> int:
+    """FLOPs of the MAT encoder per agent-step with ``num_agents`` agents."""
     d = cfg.d_model
-    block = _dense(d, 3 * d) + _attention(n_agents, d) + _dense(d, d) + 2 * _dense(d, d)
+    block = _dense(d, 3 * d) + _attention(num_agents, d) + _dense(d, d) + 2 * _dense(d, d)
     head = _dense(d, d) + _dense(d, 1)
     return int(_dense(cfg.lstm_dim, d) + cfg.n_encoder_blocks * block + head)
 
@@ -85,15 +85,15 @@ def _decoder(cfg: ModelConfig, keys: float) -> float:
     return cfg.n_decoder_blocks * block + _dense(d, d) + _dense(d, cfg.num_actions)
 
 
-def flops_per_agent_step(cfg: ModelConfig, n_agents: int) -> FlopsBreakdown:
-    """Analytic FLOPs per agent-step for ``n_agents`` agents (see the module docstring)."""
+def flops_per_agent_step(cfg: ModelConfig, num_agents: int) -> FlopsBreakdown:
+    """Analytic FLOPs per agent-step for ``num_agents`` agents (see the module docstring)."""
     return FlopsBreakdown(
-        n_agents=n_agents,
+        num_agents=num_agents,
         features=feature_flops(cfg),
-        encoder=encoder_flops(cfg, n_agents),
-        decoder=int(_decoder(cfg, (n_agents + 1) / 2)),
-        decoder_cached_executed=int(_decoder(cfg, n_agents)),
-        decoder_full_recompute_executed=int(n_agents * _decoder(cfg, (n_agents + 1) / 2)),
+        encoder=encoder_flops(cfg, num_agents),
+        decoder=int(_decoder(cfg, (num_agents + 1) / 2)),
+        decoder_cached_executed=int(_decoder(cfg, num_agents)),
+        decoder_full_recompute_executed=int(num_agents * _decoder(cfg, (num_agents + 1) / 2)),
     )
 
 
@@ -128,7 +128,7 @@ BACKWARD_FACTOR = 2
 convention for matmul-dominated networks)."""
 
 
-def training_flops_per_agent_step(cfg: ModelConfig, n_agents: int, rollout_steps: int, epochs: int,
+def training_flops_per_agent_step(cfg: ModelConfig, num_agents: int, rollout_steps: int, epochs: int,
                                   expert_stream: bool = False) -> TrainingFlops:
     """Executed FLOPs of one training iteration of :mod:`separ_jax.train`, per agent-step.
 
@@ -146,12 +146,12 @@ def training_flops_per_agent_step(cfg: ModelConfig, n_agents: int, rollout_steps
       and its own sequence pass (features + encoder + one decoder) in every epoch.
 
     Args:
-      cfg: the model; n_agents: N; rollout_steps: T; epochs: PPO epochs.
+      cfg: the model; num_agents: N; rollout_steps: T; epochs: PPO epochs.
     Returns:
       :class:`TrainingFlops` (divide the per-iteration total by ``T·B·N`` to get these).
     """
-    base = flops_per_agent_step(cfg, n_agents)
-    dec_full = _decoder(cfg, n_agents)
+    base = flops_per_agent_step(cfg, num_agents)
+    dec_full = _decoder(cfg, num_agents)
     per_pass = 1 + BACKWARD_FACTOR
     rollout = base.features + base.encoder + base.decoder_cached_executed + (base.features + base.encoder) / rollout_steps
     update = epochs * per_pass * (base.features + base.encoder + 2 * dec_full)

@@ -13,16 +13,16 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def index_order(batch: int, n_agents: int) -> jax.Array:
+def index_order(batch: int, num_agents: int) -> jax.Array:
     """``[B, N]`` the identity order (agent 0 first)."""
-    return jnp.broadcast_to(jnp.arange(n_agents, dtype=jnp.int32), (batch, n_agents))
+    return jnp.broadcast_to(jnp.arange(num_agents, dtype=jnp.int32), (batch, num_agents))
 
 
-def random_order(key: jax.Array, batch: int, n_agents: int) -> jax.Array:
+def random_order(key: jax.Array, batch: int, num_agents: int) -> jax.Array:
     """``[B, N]`` an independent uniformly random permutation per environment (draw a fresh key
     every step for the paper's ``random`` order)."""
     keys = jax.random.split(key, batch)
-    perm = jax.vmap(lambda k: jax.random.permutation(k, n_agents))(keys)
+    perm = jax.vmap(lambda k: jax.random.permutation(k, num_agents))(keys)
     return perm.astype(jnp.int32)
 
 

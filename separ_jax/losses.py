@@ -1,0 +1,179 @@
+"""Pure training losses: GAE, the PPO clipped surrogate, the value loss, the entropy bonus and the
+behaviour-cloning cross-entropy (SPEC §6).
+
+Every function here is a pure function of arrays (no config, no model, no RNG), so the trainer can
+call it inside its jitted iteration and the tests can pin it with known answers.
+
+Bit-exactness. These functions were cut out of ``Trainer._advantages`` / ``Trainer._loss`` and
+perform the *same float32 operations in the same order* (``tests/test_losses.py`` compares them
+bit for bit, and their jaxprs, with verbatim copies of the old code). Two things keep it so:
+
+* ``gamma``, ``lam``, ``clip`` and ``huber_delta`` are meant to be **Python floats** (config
+  values), as before: products such as ``gamma * lam`` and ``1.0 - clip`` are then folded in
+  float64 by Python and rounded once to float32. Passing jax arrays instead still works, but
+  those sub-expressions would be computed in float32 and may differ in the last bit.
+* Keep the shapes the old code used (e.g. ``[T, B, N]``, not a flattened ``[T*B, N]``) when the
+  numbers must match an older run: a reduction over a differently shaped array may sum in a
+  different order.
+
+Shape letters: ``T`` rollout steps, ``B`` environments, ``N`` agents, ``A`` actions.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+from jax import lax
+
+# Added to the standard deviation when normalising advantages, so a batch of equal advantages
+# (std 0) gives zeros instead of NaN.
+NORM_EPS = 1e-8
+
+
+# --------------------------------------------------------------------------------------- GAE
+def gae(rewards: jax.Array, values: jax.Array, last_values: jax.Array, terminated: jax.Array,
+        truncated: jax.Array, final_values: jax.Array, gamma: float, lam: float
+        ) -> tuple[jax.Array, jax.Array]:
+    """Per-agent generalised advantage estimation over one rollout.
+
+    Args:
+      rewards: ``[T, B, N]`` float32 reward of agent i for step t (env reward units).
+      values: ``[T, B, N]`` float32 V_i(s_t) from the rollout (same units, discounted return).
+      last_values: ``[B, N]`` float32 V_i of the state after the last step (bootstrap of the
+        rollout's cut, the episode goes on there).
+      terminated: ``[T, B]`` bool, step t ended the episode in a true terminal state.
+      truncated: ``[T, B]`` bool, step t ended the episode by the time limit.
+      final_values: ``[T, B, N]`` float32 V_i of the true final state of step t where
+        ``truncated`` (ignored elsewhere): after an auto-reset ``values[t + 1]`` belongs to the
+        next episode, so a truncated step bootstraps from this instead.
+      gamma: discount (Python float). lam: GAE lambda (Python float).
+    Returns:
+      ``(advantages, returns)``, both ``[T, B, N]`` float32; ``returns = advantages + values``
+      (the value targets).
+    """
+    next_values = jnp.concatenate([values[1:], last_values[None]], axis=0)
+    # Time-limit truncation is not a terminal: bootstrap with V(true final state).
+    next_values = jnp.where(truncated[..., None], final_values, next_values)
+    not_terminal = 1.0 - terminated[..., None].astype(jnp.float32)  # terminals do not bootstrap
+    # Either end of an episode cuts the recursion: the next step belongs to another episode.
+    continues = 1.0 - (terminated | truncated)[..., None].astype(jnp.float32)
+    deltas = rewards + gamma * next_values * not_terminal - values
+
+    def back(acc, xs):
+        delta, cont = xs
+        # Written as before: ``gamma * lam`` is one Python-float product (see module doc).
+        acc = delta + gamma * lam * cont * acc
+        return acc, acc
+
+    _, adv = lax.scan(back, jnp.zeros_like(last_values), (deltas, continues), reverse=True)
+    returns = adv + values
+    return adv, returns
+
+
+def normalize(x: jax.Array) -> jax.Array:
+    """``(x - mean(x)) / (std(x) + 1e-8)`` over all elements of ``x`` (any shape, same shape out).
+
+    Advantage normalisation over the whole batch: makes the surrogate's scale independent of the
+    reward scale. ``std`` is the population std (``ddof=0``).
+    """
+    return (x - x.mean()) / (x.std() + NORM_EPS)
+
+
+def joint_advantage(advantages: jax.Array) -> jax.Array:
+    """The joint (team) advantage ``[T, B]`` from per-agent advantages ``[T, B, N]``.
+
+    Mean over agents (by linearity, the GAE of the mean reward with the mean value), then
+    :func:`normalize` over the whole ``[T, B]`` batch. Dimensionless.
+    """
+    return normalize(jnp.mean(advantages, axis=-1))
+
+
+# --------------------------------------------------------------------------------------- PPO
+def ppo_loss(log_probs: jax.Array, behaviour_log_probs: jax.Array, advantages: jax.Array,
+             clip: float) -> tuple[jax.Array, dict]:
+    """PPO's clipped surrogate on per-agent ratios (to be minimised).
+
+    Args:
+      log_probs: ``[T, B, N]`` float32 log pi_theta(a_i | ...) of the taken actions now (nats).
+      behaviour_log_probs: ``[T, B, N]`` float32 the same under the behaviour policy (rollout).
+      advantages: broadcastable to ``log_probs``: ``[T, B, 1]`` for the joint advantage (every
+        agent's ratio weighted by the team's advantage), ``[T, B, N]`` for per-agent ones.
+      clip: PPO epsilon (Python float).
+    Returns:
+      ``(loss, stats)``: ``loss = -mean(min(r * A, clip(r, 1 - eps, 1 + eps) * A))`` with
+      ``r = exp(log_probs - behaviour_log_probs)``, a float32 scalar; ``stats`` holds float32
+      scalars ``approx_kl`` (``mean(old - new)``, nats), ``clip_frac`` (fraction of ratios
+      outside the band) and ``ratio_max_dev`` (``max |r - 1|``; 0 on the first minibatch).
+    """
+    ratio = jnp.exp(log_probs - behaviour_log_probs)
+    adv = advantages
+    surrogate = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * adv))
+    stats = {
+        "approx_kl": jnp.mean(behaviour_log_probs - log_probs),
+        "clip_frac": jnp.mean(jnp.abs(ratio - 1.0) > clip),
+        "ratio_max_dev": jnp.max(jnp.abs(ratio - 1.0)),
+    }
+    return surrogate, stats
+
+
+def value_loss(values: jax.Array, returns: jax.Array, huber_delta: float) -> jax.Array:
+    """Huber value loss (MAT's choice; not clipped), a float32 scalar.
+
+    Args:
+      values: ``[...]`` float32 V predicted now. returns: same shape, the GAE targets.
+      huber_delta: the Huber threshold (Python float, return units): quadratic
+        ``0.5 * e^2`` for ``|e| <= delta``, linear ``0.5 * delta^2 + delta * (|e| - delta)`` above.
+    Returns:
+      the mean over all elements of the Huber loss of ``values - returns``.
+    """
+    return jnp.mean(optax.huber_loss(values, returns, delta=huber_delta))
+
+
+def entropy_bonus(entropy: jax.Array) -> jax.Array:
+    """Mean policy entropy (nats), a float32 scalar; the trainer *subtracts*
+    ``entropy_coef * entropy_bonus(...)`` from the loss. ``entropy``: ``[...]`` per-agent
+    entropies of the current policy."""
+    return jnp.mean(entropy)
+
+
+# ---------------------------------------------------------------------------------------- BC
+def label_log_probs(logits: jax.Array, labels: jax.Array) -> jax.Array:
+    """``log_softmax(logits)[label]``: ``logits [..., A]`` float32, ``labels [...]`` int in
+    ``0..A-1`` -> ``[...]`` float32 log-probabilities (nats).
+
+    The same operations as the teacher-forced decoder's ``log_probs`` (log_softmax over the last
+    axis, then a gather), so applied to its ``logits`` it gives the same bits on real agents.
+    """
+    logp_all = jax.nn.log_softmax(logits, axis=-1)
+    return jnp.take_along_axis(logp_all, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]
+
+
+def bc_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Behaviour-cloning cross-entropy ``-log pi(a* | ô, a*_<k)``, a float32 scalar (nats).
+
+    Args:
+      logits: ``[..., A]`` float32 teacher-forced decoder logits (``DecodeOutput.logits`` /
+        ``EvalOutput.logits``: computed with the expert actions as the decoder's inputs, in the
+        rollout's decoding order).
+      labels: ``[...]`` int expert actions a*, the same ones fed to the decoder.
+      mask: ``[...]`` bool or None. None: mean over all positions (what the trainer does; with
+        no padding this equals ``-mean(DecodeOutput.log_probs)`` bit for bit). Given: mean over
+        the True positions only (padded agents, whose logits are 0, are left out, not counted as
+        zeros); 0 when no position is True.
+    """
+    return negative_log_likelihood(label_log_probs(logits, labels), mask)
+
+
+def negative_log_likelihood(log_probs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """``-mean(log_probs)`` (over the True positions of ``mask``; 0 when none), a float32 scalar.
+
+    :func:`bc_loss` from the expert actions' log-probabilities when the decoder already
+    returns them (``EvalOutput.log_probs`` of the teacher-forced pass on the labels): the
+    trainer takes this path, which keeps XLA from fusing a second log-softmax differently
+    inside the whole training program (the value is the same up to the last float bit).
+    """
+    if mask is None:
+        return -jnp.mean(log_probs)
+    mask = mask.astype(bool)
+    return -jnp.sum(jnp.where(mask, log_probs, 0.0)) / jnp.maximum(jnp.sum(mask), 1)

@@ -1,0 +1,129 @@
+"""The rollout engine (env/rollout.py): one instance convention, auto-reset, truncation values,
+batched maps, compile-once."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from env.environment import Environment
+from env.map_specs import load_map
+from env.observation import make_observation_tables
+from env.rollout import make_evaluation, make_rollout, reset_episodes, reset_streams
+from env.types import EnvConfig
+from experts.policies import PIBTPolicy, RandomPolicy
+from experts.rollout import baseline_rollout
+from separ_jax.model.api import SeparModel
+from separ_jax.model.config import make_config
+from separ_jax.policy import SeparPolicy
+
+N = 4
+
+
+@pytest.fixture(scope="module")
+def env():
+    return Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=N, max_steps=12))
+
+
+@pytest.fixture(scope="module")
+def model():
+    return SeparModel(make_config("tiny", fov=5))
+
+
+def trees_equal(a, b):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def test_every_policy_gets_the_same_instances_from_the_same_keys(env, model):
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    separ = SeparPolicy(model, N, 5)
+    starts = [reset_episodes(env, p, keys, env.params)[0] for p in (PIBTPolicy(N), RandomPolicy(N), separ)]
+    assert trees_equal(starts[0].env, starts[1].env) and trees_equal(starts[0].env, starts[2].env)
+    # PIBT's tie-breaks (the policy side of an instance) are the same for PIBT and for SePar's expert.
+    assert trees_equal(starts[0].policy, starts[2].policy.expert)
+    # Instance i depends on keys[i] only: a smaller batch plays the same first instances.
+    fewer, _ = reset_episodes(env, PIBTPolicy(N), keys[:2], env.params)
+    assert trees_equal(fewer.env, jax.tree.map(lambda x: x[:2], starts[0].env))
+
+
+def test_expert_driven_separ_replays_the_pibt_episode_exactly(env, model):
+    # The same instances by construction, end to end: SePar driven by its PIBT labels and PIBT
+    # itself, evaluated from the same keys, produce identical episodes.
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    params = model.init(jax.random.PRNGKey(0), N)
+    tables = make_observation_tables(env)
+    emit = lambda s: s.state.positions
+    pibt_metrics, _, pibt_positions = make_evaluation(env, PIBTPolicy(N), emit=emit)(None, env.params, None, keys)
+    driven = SeparPolicy(model, N, 5, mode="expert", labels=True)
+    separ_metrics, _, separ_positions = make_evaluation(env, driven, emit=emit)(params, env.params, tables, keys)
+    np.testing.assert_array_equal(pibt_positions, separ_positions)
+    assert trees_equal(pibt_metrics, separ_metrics)
+    assert float(np.sum(pibt_metrics["goals_reached"])) > 0
+
+
+def test_auto_reset_starts_fresh_instances_and_keeps_the_true_final_state(env):
+    short = Environment(env.grid_map, EnvConfig(num_agents=N, max_steps=4))
+    policy = PIBTPolicy(N)
+    start = reset_streams(short, policy, jax.random.PRNGKey(1), 2, short.params)
+    run = jax.jit(make_rollout(short, policy, 10, auto_reset=True,
+                               emit=lambda s: (s.done, s.state.time, s.next_state.time)))
+    final, (done, time_before, time_after) = run(None, short.params, None, start, jax.random.PRNGKey(2))
+    np.testing.assert_array_equal(done[:, 0], [t % 4 == 3 for t in range(10)])
+    np.testing.assert_array_equal(time_before[:, 0], [t % 4 for t in range(10)])
+    assert np.all(time_after[done] == 4)  # the ended episode's own final state
+    np.testing.assert_array_equal(final.env.time, [2, 2])
+
+
+def test_truncation_values_only_on_truncating_steps(env, model):
+    short = Environment(env.grid_map, EnvConfig(num_agents=N, max_steps=3))
+    policy = SeparPolicy(model, N, 5, labels=True)
+    params = model.init(jax.random.PRNGKey(0), N)
+    tables = make_observation_tables(short)
+    start = reset_streams(short, policy, jax.random.PRNGKey(1), 2, short.params)
+    run = jax.jit(make_rollout(short, policy, 7, auto_reset=True, bootstrap=True,
+                               emit=lambda s: (s.info.truncated, s.final_values, s.extras["reset"])))
+    _, (truncated, final_values, reset) = run(params, short.params, tables, start, jax.random.PRNGKey(2))
+    assert np.all(final_values[~truncated] == 0) and np.all(final_values[truncated] != 0)
+    # The observation after a truncation starts an episode: the LSTM carry is reset there.
+    np.testing.assert_array_equal(reset[:, :, 0], np.concatenate([[True], truncated[:-1, :].all(1)])[:, None].repeat(2, 1))
+    with pytest.raises(ValueError, match="bootstrap_values"):
+        make_rollout(short, PIBTPolicy(N), 3, bootstrap=True)
+
+
+def test_batched_maps_equal_one_map_at_a_time():
+    from experts.batching import stack_params
+
+    maps = [load_map("warehouse_tiny")] * 2
+    envs = [Environment(m, EnvConfig(num_agents=N, max_steps=16, task="lmapf")) for m in maps]
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    batched = baseline_rollout(envs[0], 16, params_batched=True)(stack_params([e.params for e in envs]), keys)
+    single = baseline_rollout(envs[0], 16)(envs[0].params, keys)
+    assert trees_equal(batched.final, single.final)
+
+
+def test_an_evaluation_compiles_once(env):
+    traces = []
+    policy = PIBTPolicy(N)
+
+    class Counting(PIBTPolicy):
+        def act(self, *args, **kw):
+            traces.append(1)
+            return policy.act(*args, **kw)
+
+    run = make_evaluation(env, Counting(N))
+    for seed in range(3):
+        metrics, done_step, _ = run(None, env.params, None, jax.random.split(jax.random.PRNGKey(seed), 2))
+    assert len(traces) == 1
+    np.testing.assert_array_equal(done_step, [12, 12])
+
+
+def test_random_policy_draws_differ_per_step_and_stay_in_range(env):
+    run = jax.jit(make_rollout(env, RandomPolicy(N), 6, emit=lambda s: s.actions))
+    start, key = reset_episodes(env, RandomPolicy(N), jax.random.split(jax.random.PRNGKey(0), 2), env.params)
+    _, actions = run(None, env.params, None, start, key)
+    actions = np.asarray(actions)
+    assert actions.shape == (6, 2, N) and actions.min() >= 0 and actions.max() <= 4
+    assert len({a.tobytes() for a in actions}) > 1
