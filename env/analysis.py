@@ -1,6 +1,8 @@
 """Map analysis, computed once per map on the host in numpy (SPEC §3.2).
 
-* :func:`bfs_distances` — 4-neighbour shortest-path distance tables from a set of source cells;
+* :func:`bfs_distances` — 4-neighbour shortest-path distance tables from a set of source cells
+  (and :func:`bfs_working_bytes`, its memory besides the output);
+* :func:`spread_cells` — a deterministic, evenly spread subset of a set of cells (bounded goal sets);
 * :func:`connected_components` / :func:`largest_component_mask` — connectivity of the free cells;
 * :func:`find_corridors` — single-file corridors and their endpoints (observation channels 10–12);
 * :func:`map_stats` — the Path Finding Complexity Index (PFCI) and the numbers behind it.
@@ -31,6 +33,12 @@ PFCI_ALPHA = 1e-3
 # writes of the frontier BFS are cache-bound, so chunks this small measured ~2x faster than
 # 8x larger ones, and memory stays bounded however many sources the caller asks for.
 _BFS_CHUNK_PAIRS = 1 << 20
+
+
+# Bytes per (source, padded cell) pair of one chunk: 9 for the chunk's distances, stamps and
+# visited flags, plus a margin for the frontier arrays. Measured peak besides the output
+# (tracemalloc): 12.5 MiB for 1 Mi pairs on den520d and on a 300x300 room, under 16 MiB.
+_BFS_BYTES_PER_PAIR = 16
 
 
 def _as_free(free: np.ndarray) -> np.ndarray:
@@ -126,6 +134,82 @@ def bfs_distances(free: np.ndarray, sources: np.ndarray) -> np.ndarray:
             frontier = cand
         out[g0 : g0 + gc] = dist.reshape(gc, h + 2, wp)[:, 1:-1, 1:-1]
     return out
+
+
+def bfs_working_bytes(shape: tuple[int, int], num_sources: int) -> int:
+    """Upper estimate of the memory :func:`bfs_distances` needs besides its output.
+
+    Args:
+      shape: ``(H, W)`` of the map.
+      num_sources: G, the number of sources.
+    Returns:
+      bytes (int): one chunk's working arrays. It does not grow with G beyond one chunk
+      (about 16 MiB; one source's worth, ``16 (H + 2) (W + 2)`` B, on maps over 1 Mi cells).
+      The output itself is ``G * H * W * 4`` bytes.
+    """
+    h, w = (int(x) for x in shape)
+    cells = (h + 2) * (w + 2)
+    chunk = max(1, min(int(num_sources), _BFS_CHUNK_PAIRS // cells))
+    return chunk * cells * _BFS_BYTES_PER_PAIR if num_sources > 0 else 0
+
+
+def hilbert_index(cells: np.ndarray, side: int) -> np.ndarray:
+    """Position of each cell along a Hilbert curve covering a ``side x side`` square.
+
+    Args:
+      cells: ``[K, 2]`` int ``(row, col)``, each in ``0..side-1``.
+      side: a power of two.
+    Returns:
+      ``[K]`` int64 in ``0..side**2 - 1``; cells consecutive on the curve are 4-neighbours, and
+      every run of ``4**j`` consecutive indices (aligned to a multiple of it) fills one
+      ``2**j x 2**j`` aligned block.
+    """
+    if side < 1 or side & (side - 1):
+        raise ValueError(f"hilbert_index: side must be a power of two, got {side}")
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    x, y = cells[:, 1].copy(), cells[:, 0].copy()
+    d = np.zeros(len(cells), dtype=np.int64)
+    s = side // 2
+    while s > 0:  # the classic xy2d, vectorised over cells (one pass per bit)
+        rx = ((x & s) > 0).astype(np.int64)
+        ry = ((y & s) > 0).astype(np.int64)
+        d += s * s * ((3 * rx) ^ ry)
+        flip = (ry == 0) & (rx == 1)
+        x = np.where(flip, side - 1 - x, x)
+        y = np.where(flip, side - 1 - y, y)
+        swap = ry == 0
+        x, y = np.where(swap, y, x), np.where(swap, x, y)
+        s //= 2
+    return d
+
+
+def spread_cells(cells: np.ndarray, k: int) -> np.ndarray:
+    """A deterministic subset of ``k`` cells spread evenly over the map.
+
+    The cells are ordered along a Hilbert curve over the smallest power-of-two square holding
+    them, cut into ``k`` runs of (nearly) equal count, and the middle cell of each run is kept.
+    A Hilbert run is a spatially compact piece of the map, so every region gets goals in
+    proportion to its cells, with no clumps and no gaps. Why not the alternatives: a stride
+    over row-major order aliases with the width (a stride of exactly W keeps one column), and
+    a seeded random choice clumps and depends on NumPy's generator streams, which NumPy does
+    not promise to keep across versions. This rule is integer arithmetic only, so a map and a
+    ``k`` give the same subset on every machine.
+
+    Args:
+      cells: ``[G, 2]`` int ``(row, col)``, distinct, non-negative.
+      k: the subset size, >= 1.
+    Returns:
+      ``[min(k, G), 2]`` int32, in the order they come in ``cells`` (row-major for the
+      environment's goal set, so goal ids keep that order); all of ``cells`` when ``k >= G``.
+    """
+    cells = np.asarray(cells).reshape(-1, 2)
+    g = len(cells)
+    if k >= g:
+        return cells.astype(np.int32)
+    side = 1 << int(cells.max()).bit_length()  # smallest power of two > every coordinate
+    order = np.argsort(hilbert_index(cells, side), kind="stable")
+    pick = order[(2 * np.arange(k, dtype=np.int64) + 1) * g // (2 * k)]  # middle of each run
+    return cells[np.sort(pick)].astype(np.int32)
 
 
 def _label_graph(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -27,12 +27,23 @@ Episode semantics:
     ``on_target: nothing``, and the goal reward is paid on arrival only);
   * ``done`` is the time limit (``info.truncated``) or, in ``mapf``, every agent on its goal
     (``info.terminated``). Learners must bootstrap through truncation.
+
+Memory: the ``[G, H, W]`` int32 distance table is the one per-map constant that can outgrow a
+machine (G goal cells x H x W x 4 B; every free cell of a 300x300 room is 30 GiB, built on the
+host and then copied, so twice that at the peak). The constructor estimates it before
+allocating anything and refuses a map over its budget with an :class:`InputError` naming the
+bytes and the ways out (``EnvConfig.max_goal_cells``, a larger budget, a smaller map). The
+budget is ``Environment(..., memory_budget=BYTES)``, else the environment variable
+``SEPAR_MEMORY_BUDGET`` (bytes, or with a binary suffix: ``512M``, ``8G``, ``8GiB``), else
+:data:`DEFAULT_MEMORY_BUDGET` (4 GiB).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+import os
+import re
+from typing import Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +53,20 @@ from env import analysis, dynamics, rewards, tasks
 from env.errors import InputError
 from env.maps import GridMap, check_free_cells
 from env.types import DROPPING, IDLE, EnvConfig, EnvParams, EnvState, StepInfo
+
+MEMORY_BUDGET_VAR = "SEPAR_MEMORY_BUDGET"
+"""Environment variable holding the default memory budget of :class:`Environment` (bytes)."""
+
+DEFAULT_MEMORY_BUDGET = 4 << 30
+"""Memory budget (bytes) of the per-map tables when neither the argument nor the variable is set."""
+
+# Per-cell bytes of the other per-map tables, an allowance that covers cell_goal and the
+# obstacle copies here and the observer's corridor tables ([H, W] + [H, W, 5] int32 each, built
+# later by env.observation.make_observation_tables): small beside the distance table, but it
+# keeps the estimate an upper bound for maps with few goal cells.
+_PER_CELL_BYTES = 64
+
+_UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -79,13 +104,23 @@ class Environment:
       orders: optional MAPD order table (e.g. from :func:`env.orders.load_orders_csv`).
       distances: build the ``[G, H, W]`` BFS distance tables (the expert and the observation
         need them; a dynamics-only benchmark can skip them).
+      memory_budget: bytes the per-map tables may take while they are built (an int, or a
+        string such as ``"8G"``); default: ``$SEPAR_MEMORY_BUDGET``, else 4 GiB. A map whose
+        tables would need more is refused before anything is allocated (see the module
+        docstring and :func:`table_bytes`).
 
     Goal set: MAPD uses pickups ∪ drop-offs (∪ the order file's cells); an instance uses its
     own goals; otherwise (``mapf``/``lmapf`` with sampled goals) every goal-eligible free cell of
-    the largest connected component. Random starts are drawn from the start-eligible cells of
+    the largest connected component, or, with ``config.max_goal_cells = K > 0`` and more
+    eligible cells than K, K of them spread evenly over the map
+    (:func:`env.analysis.spread_cells`). Random starts are drawn from the start-eligible cells of
     that component, so every sampled goal is reachable. Instances are checked at build time:
     a goal unreachable from its agent's start is an :class:`InputError`, never a mid-episode
     surprise.
+
+    Raises:
+      InputError: a bad instance, order table or budget, a map that cannot host the task, or
+        tables over the memory budget.
     """
 
     def __init__(
@@ -95,10 +130,12 @@ class Environment:
         instance: Optional[Instance] = None,
         orders: Optional[OrderTable] = None,
         distances: bool = True,
+        memory_budget: Union[int, str, None] = None,
     ):
         self.grid_map = grid_map
         self.config = config
-        self.params = _build_params(grid_map, config, instance, orders, distances)
+        self.memory_budget = resolve_memory_budget(memory_budget)
+        self.params = _build_params(grid_map, config, instance, orders, distances, self.memory_budget)
 
     @property
     def num_agents(self) -> int:
@@ -219,6 +256,101 @@ class Environment:
         return out
 
 
+# ---------------------------------------------------------------------- memory budget
+def parse_bytes(text: Union[int, str], what: str = "memory budget") -> int:
+    """A byte count from ``4294967296``, ``"512M"``, ``"8G"``, ``"8GiB"``, ``"1.5g"`` (binary units).
+
+    Args:
+      text: an int, or a number with an optional suffix K, M, G or T (powers of 1024), which
+        may be followed by ``B`` or ``iB``; case and spaces do not matter.
+      what: the input's name for the error message.
+    Returns:
+      bytes, a positive int.
+    Raises:
+      InputError: not a positive byte count.
+    """
+    if isinstance(text, (int, np.integer)) and not isinstance(text, bool):
+        value = int(text)
+    else:
+        m = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*([kmgt]?)(?:i?b)?\s*", str(text), flags=re.IGNORECASE)
+        if not m:
+            raise InputError(f"{what}: {text!r} is not a byte count (e.g. 4294967296, 512M, 8G)")
+        value = int(float(m.group(1)) * _UNITS[m.group(2).lower()])
+    if value < 1:
+        raise InputError(f"{what}: must be a positive number of bytes, got {text!r}")
+    return value
+
+
+def resolve_memory_budget(memory_budget: Union[int, str, None] = None) -> int:
+    """The budget in bytes: the argument, else ``$SEPAR_MEMORY_BUDGET``, else 4 GiB.
+
+    Raises:
+      InputError: a value that is not a positive byte count (naming where it came from).
+    """
+    if memory_budget is not None:
+        return parse_bytes(memory_budget, "memory_budget")
+    env_value = os.environ.get(MEMORY_BUDGET_VAR, "").strip()
+    if env_value:
+        return parse_bytes(env_value, MEMORY_BUDGET_VAR)
+    return DEFAULT_MEMORY_BUDGET
+
+
+def format_bytes(n: int) -> str:
+    """``n`` bytes in binary units with one decimal: ``"30.2 GiB"``, ``"512.0 MiB"``, ``"12 B"``."""
+    for unit, size in (("TiB", 1 << 40), ("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if n >= size:
+            return f"{n / size:.1f} {unit}"
+    return f"{n} B"
+
+
+def table_bytes(shape: tuple[int, int], num_goals: int, with_distances: bool = True) -> int:
+    """Peak bytes of building the per-map tables of an ``H x W`` map with G goal cells.
+
+    The ``[G, H, W]`` int32 distance table counts twice (it is built in numpy, then copied to
+    the device; on CPU both copies share the host's memory until the first is freed), plus the
+    BFS working memory (:func:`env.analysis.bfs_working_bytes`) and an allowance of
+    ``64 B`` per cell for the smaller ``[H, W]``-sized tables (``cell_goal``, the observer's
+    corridor tables).
+
+    Args:
+      shape: ``(H, W)``.
+      num_goals: G.
+      with_distances: False when the distance table is not built.
+    Returns:
+      bytes (int).
+    """
+    h, w = (int(x) for x in shape)
+    total = _PER_CELL_BYTES * h * w
+    if with_distances:
+        total += 2 * num_goals * h * w * 4 + analysis.bfs_working_bytes((h, w), num_goals)
+    return total
+
+
+def _check_memory(name: str, shape: tuple[int, int], num_goals: int, budget: int, sampled_goals: bool) -> None:
+    """Raises InputError (one line: bytes, budget, ways out) when the tables exceed ``budget``."""
+    need = table_bytes(shape, num_goals)
+    if need <= budget:
+        return
+    h, w = shape
+    table = num_goals * h * w * 4
+    per_goal = 2 * h * w * 4
+    need_g = -(-need // (1 << 30))  # a budget that would do, rounded up to whole GiB
+    # The largest goal set that fits (the working memory of a full chunk, so it is not an overestimate).
+    fits = (budget - table_bytes(shape, 0, with_distances=False) - analysis.bfs_working_bytes(shape, num_goals)) // per_goal
+    if sampled_goals and fits >= 1:
+        bound = f"bound the goal set with max_goal_cells (<= {fits:,} fits; CLI --max-goal-cells N, training --set env.max_goal_cells=N), "
+    elif sampled_goals:
+        bound = "bound the goal set with max_goal_cells (CLI --max-goal-cells N, training --set env.max_goal_cells=N), "
+    else:
+        bound = "use fewer goal cells (instance goals, pickups and drop-offs), "
+    raise InputError(
+        f"{name}: the distance tables would need {format_bytes(need)} ({need:,} B) to build, over the memory budget of "
+        f"{format_bytes(budget)}: distance table {format_bytes(table)} = {num_goals:,} goal cells x {h} x {w} x 4 B, "
+        f"held twice while copied to the device, plus working memory; "
+        f"{bound}raise the budget ({MEMORY_BUDGET_VAR}={need_g}G or Environment(memory_budget=...)), or use a smaller map"
+    )
+
+
 # ---------------------------------------------------------------------- building the constants
 def _cells_of(mask: np.ndarray) -> np.ndarray:
     return np.argwhere(mask).astype(np.int32).reshape(-1, 2)
@@ -230,6 +362,7 @@ def _build_params(
     instance: Optional[Instance],
     orders: Optional[OrderTable],
     with_distances: bool,
+    memory_budget: int = DEFAULT_MEMORY_BUDGET,
 ) -> EnvParams:
     free = grid_map.free
     labels = analysis.connected_components(free)
@@ -282,9 +415,17 @@ def _build_params(
             seqs.append(seq)
         goal_cells = np.unique(np.concatenate(seqs), axis=0).astype(np.int32)
     else:
+        k = cfg.max_goal_cells
+        if cfg.task == "mapf" and 0 < k < n:
+            raise InputError(f"max_goal_cells: {k} is fewer than the {n} agents; mapf needs a distinct goal per agent (use 0 or >= {n})")
         goal_cells = _cells_of(main & grid_map.goal_mask)
         if len(goal_cells) == 0:
             raise InputError(f"{name}: no goal-eligible free cell in the largest connected component")
+        if k > 0:
+            goal_cells = analysis.spread_cells(goal_cells, k)  # unchanged when k >= G
+    if with_distances:
+        # Before anything of size G x H x W exists: a refused map costs milliseconds.
+        _check_memory(name, (h, w), len(goal_cells), memory_budget, sampled_goals=instance is None and cfg.task != "mapd")
 
     start_cells = _cells_of(main & grid_map.start_mask)
     if fixed_starts is None and len(start_cells) < n:

@@ -43,7 +43,7 @@ def load_map(spec: str) -> GridMap:
             arr = np.load(spec, allow_pickle=False)
         except FileNotFoundError:
             raise InputError(f"{spec}: no such file") from None
-        except (ValueError, OSError) as e:
+        except (ValueError, OSError, EOFError) as e:  # EOFError: an empty or truncated file
             raise InputError(f"{spec}: not a readable .npy array ({e})") from None
         return from_array(arr, name=os.path.basename(spec))
     if os.path.exists(spec) or spec.endswith(".txt"):

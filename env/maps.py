@@ -95,7 +95,11 @@ def check_free_cells(cells, obstacles: np.ndarray, what: str) -> None:
     ``what`` names the input and the cell's role, e.g. ``"orders.csv: line 3: pickup"``.
     """
     h, w = obstacles.shape
-    for r, c in np.asarray(cells, dtype=np.int64).reshape(-1, 2):
+    try:
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    except (OverflowError, ValueError, TypeError):
+        raise InputError(f"{what}: cells must be integer (row, col) pairs inside the {h}x{w} map") from None
+    for r, c in cells:
         if not (0 <= r < h and 0 <= c < w):
             raise InputError(f"{what} ({r}, {c}) is outside the {h}x{w} map")
         if obstacles[r, c]:
@@ -211,7 +215,8 @@ def parse_pogema_string(text: str, name: str = "map", first_line: int = 1) -> Gr
 
 def _read_text(path: str) -> str:
     try:
-        with open(path, encoding="utf-8") as f:
+        # utf-8-sig: a byte-order mark (as some Windows editors write) is not part of the map.
+        with open(path, encoding="utf-8-sig") as f:
             return f.read()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
@@ -326,18 +331,29 @@ def load_yaml(path: str):
         raise InputError(f"{path}: {where}{problem}") from None
 
 
-def load_pogema_maps_yaml(path: str) -> dict[str, GridMap]:
-    """Reads a POGEMA ``maps.yaml`` (name -> grid string) into ``{name: GridMap}``."""
+def _pogema_yaml_entries(path: str) -> tuple[dict, dict[str, int]]:
+    """The raw ``{name: value}`` mapping of a ``maps.yaml`` and each block's first grid line."""
     data = load_yaml(path)
     if not isinstance(data, dict) or not data:
         raise InputError(f"{path}: expected a mapping of map names to grid strings")
-    first_rows = _block_first_lines(_read_text(path))
-    out = {}
-    for name, text in data.items():
-        if not isinstance(text, str):
-            raise InputError(f"{path}: entry {name!r} is not a grid string")
-        out[str(name)] = parse_pogema_string(text, name=f"{path}:{name}", first_line=first_rows.get(str(name), 1))
-    return out
+    return data, _block_first_lines(_read_text(path))
+
+
+def _parse_entry(path: str, name, text, first_rows: dict[str, int]) -> GridMap:
+    """One ``maps.yaml`` entry as a GridMap; errors name ``FILE:ENTRY`` (and the file line)."""
+    if not isinstance(text, str):
+        raise InputError(f"{path}: entry {name!r} is not a grid string")
+    return parse_pogema_string(text, name=f"{path}:{name}", first_line=first_rows.get(str(name), 1))
+
+
+def load_pogema_maps_yaml(path: str) -> dict[str, GridMap]:
+    """Reads a POGEMA ``maps.yaml`` (name -> grid string) into ``{name: GridMap}``.
+
+    Every entry is parsed, so one bad entry fails the whole file (naming it); to read one map,
+    use :func:`load_pogema_map`, which checks only that entry.
+    """
+    data, first_rows = _pogema_yaml_entries(path)
+    return {str(name): _parse_entry(path, name, text, first_rows) for name, text in data.items()}
 
 
 def _block_first_lines(text: str) -> dict[str, int]:
@@ -357,9 +373,19 @@ def _block_first_lines(text: str) -> dict[str, int]:
 
 
 def load_pogema_map(path: str, entry: str) -> GridMap:
-    """One entry of a POGEMA ``maps.yaml``."""
-    maps = load_pogema_maps_yaml(path)
-    if entry not in maps:
-        near = ", ".join(sorted(maps)[:5])
-        raise InputError(f"{path}: no map named {entry!r} (has {len(maps)} maps, e.g. {near})")
-    return maps[entry]
+    """One entry of a POGEMA ``maps.yaml``.
+
+    Only that entry is validated: a problem in another entry of the file (a ragged row, no free
+    cell) does not stop this one from loading. The YAML itself must still parse.
+
+    Raises:
+      InputError: the file is not a maps.yaml, has no such entry, or the entry is malformed
+        (the message names ``FILE:ENTRY`` and the line).
+    """
+    data, first_rows = _pogema_yaml_entries(path)
+    names = {str(name): name for name in data}  # YAML keys may be numbers; specs are strings
+    if entry not in names:
+        near = ", ".join(sorted(names)[:5])
+        raise InputError(f"{path}: no map named {entry!r} (has {len(names)} maps, e.g. {near})")
+    key = names[entry]
+    return _parse_entry(path, key, data[key], first_rows)

@@ -2,7 +2,7 @@
 
 A first line that is not numeric is taken as a header. Blank lines and lines starting with
 ``#`` are skipped. Every bad row is rejected with its line number. Orders are released at
-their step (default 0) and handed out in file order; rows whose release steps are out of order
+their step (default 0, at most 2^31 - 1) and handed out in file order; rows whose release steps are out of order
 are stably sorted by release.
 """
 
@@ -16,6 +16,8 @@ import numpy as np
 from env.environment import OrderTable
 from env.errors import InputError
 from env.maps import GridMap, _read_text, check_free_cells
+
+MAX_RELEASE = int(np.iinfo(np.int32).max)  # release steps are int32 on device
 
 
 def parse_orders_csv(text: str, grid_map: GridMap, name: str = "orders") -> OrderTable:
@@ -35,10 +37,14 @@ def parse_orders_csv(text: str, grid_map: GridMap, name: str = "orders") -> Orde
             raise InputError(f"{name}: line {lineno}: fields must be integers") from None
         pr, pc, dr, dc = values[:4]
         release = values[4] if len(values) == 5 else 0
-        check_free_cells([(pr, pc)], grid_map.obstacles, f"{name}: line {lineno}: pickup")
-        check_free_cells([(dr, dc)], grid_map.obstacles, f"{name}: line {lineno}: drop-off")
-        if release < 0:
-            raise InputError(f"{name}: line {lineno}: release step must be >= 0, got {release}")
+        h, w = grid_map.obstacles.shape
+        for role, (r, c) in (("pickup", (pr, pc)), ("drop-off", (dr, dc))):
+            # Bounds in Python ints first: a huge field must not overflow a fixed-width array.
+            if not (0 <= r < h and 0 <= c < w):
+                raise InputError(f"{name}: line {lineno}: {role} ({r}, {c}) is outside the {h}x{w} map")
+            check_free_cells([(r, c)], grid_map.obstacles, f"{name}: line {lineno}: {role}")
+        if not 0 <= release <= MAX_RELEASE:
+            raise InputError(f"{name}: line {lineno}: release step must be in 0..{MAX_RELEASE}, got {release}")
         rows.append((pr, pc, dr, dc, release))
     if not rows:
         raise InputError(f"{name}: no orders in the file")

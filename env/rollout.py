@@ -5,7 +5,7 @@ baselines, ``separ render``, ``separ demo``, the benchmarks — is :func:`make_r
 policy that follows the small :class:`Policy` protocol::
 
     policy = PIBTPolicy(env.num_agents)                       # experts.policies
-    start, run_key = reset_episodes(env, policy, keys)        # keys [B]: one per instance
+    start, run_key = reset_episodes(env, policy, keys, env.params)   # keys [B]: one per instance
     run = make_rollout(env, policy, steps=256, emit=lambda s: s.info.blocked)
     final, blocked = jax.jit(run)(None, env.params, None, start, run_key)   # blocked [T, B, N]
 
@@ -39,13 +39,24 @@ resets a batch; both derivations of its keys live here:
 
 Each step's key splits into four: the policy's two keys (a sequential policy draws its decoding
 order from the first and samples its actions with the second), the key of ``env.step`` (split
-over the environments) and the key of the auto-reset. ``run`` scans over
-``jax.random.split(key, steps)``.
+over the environments) and the key of the auto-reset. Step ``t``'s key is
+``jax.random.fold_in(key, t)``, computed inside the scan from the step index, where ``t``
+counts from ``run``'s ``first_step`` (default 0). With jax's default
+``jax_threefry_partitionable=True`` this is bit-identical to ``jax.random.split(key, T)[t]``
+(the keys the engine used before), so every earlier result is unchanged; and because step
+``t``'s key depends on ``t`` alone, not on T, a long rollout run as consecutive chunks
+(``first_step = 0, C, 2C, ...``) plays exactly the steps of one long scan.
 
 ``emit`` chooses what is stacked over time (``[T, ...]``): a function of the step's
-:class:`StepRecord`, or ``None`` for nothing (an evaluation keeps only the final states, so its
-memory does not grow with the episode length). Fields ``emit`` does not read cost nothing: XLA
+:class:`StepRecord`, or ``None`` for nothing. Fields ``emit`` does not read cost nothing: XLA
 drops them.
+
+**Long evaluations stream.** :func:`make_evaluation` runs an episode of T steps as a host loop
+over jitted chunks of at most ``chunk`` steps (one compiled program for the chunk length, at
+most one more for the remainder), carrying the rollout state and each episode's ``done_step``
+from chunk to chunk; without ``emit`` its memory is that of one chunk, whatever T (a
+20,000-step episode, or 10^7 steps, runs in the memory of 1,024). With ``emit`` the emitted
+values are stacked over all T steps, so that memory grows with T.
 
 With ``auto_reset=True`` environments whose episode ended start a fresh instance
 (:func:`reset_streams` on the step's reset key), and their policy state is replaced by the fresh
@@ -161,22 +172,28 @@ def make_rollout(env: Environment, policy: Policy, steps: int, *, auto_reset: bo
       params_axis: ``None`` (one map for the batch) or 0 (``env_params`` and ``tables`` batched).
       bootstrap: fill ``StepRecord.final_values`` with the policy's ``bootstrap_values``.
     Returns:
-      ``run(params, env_params, tables, start: RolloutState, key) -> (RolloutState, emitted)``
-      where ``params`` are the policy's, ``tables`` the
+      ``run(params, env_params, tables, start: RolloutState, key, first_step=0) ->
+      (RolloutState, emitted)`` where ``params`` are the policy's, ``tables`` the
       :func:`env.observation.make_observation_tables` of the map (``None`` when the policy reads
-      no observation), and ``key`` drives the T steps. Jit it, or call it inside a jitted program.
+      no observation), ``key`` drives the steps and ``first_step`` (int, may be traced) is the
+      index of the first of the T steps: step ``first_step + i`` uses
+      ``jax.random.fold_in(key, first_step + i)``, so ``run(..., first_step=C)`` from the final
+      state of ``run(..., first_step=0)`` continues one 2C-step rollout exactly. Jit it, or call
+      it inside a jitted program.
     """
     fov = policy.observation_fov
     if bootstrap and not hasattr(policy, "bootstrap_values"):
         raise ValueError(f"bootstrap=True but {type(policy).__name__} has no bootstrap_values")
     values_of = policy.bootstrap_values if bootstrap else None
 
-    def run(params, env_params, tables, start: RolloutState, key: jax.Array):
+    def run(params, env_params, tables, start: RolloutState, key: jax.Array, first_step=0):
         b = start.env.time.shape[0]
         observe = (lambda states: observe_batch(env_params, states, tables, fov, params_axis)) if fov else None
         env_step = jax.vmap(env.step, in_axes=(0, 0, 0, params_axis))
 
-        def body(carry: RolloutState, step_key):
+        def body(carry: RolloutState, t):
+            # fold_in(key, t) == split(key, T)[t] (partitionable threefry): chunk-independent keys.
+            step_key = jax.random.fold_in(key, t)
             k_order, k_act, k_step, k_reset = jax.random.split(step_key, 4)
             obs = observe(carry.env) if observe else None
             actions, policy_state, extras = policy.act(params, env_params, carry.env, obs, carry.policy,
@@ -206,7 +223,9 @@ def make_rollout(env: Environment, policy: Policy, steps: int, *, auto_reset: bo
                                 done=done, info=info, next_state=nxt, extras=extras, final_values=final_values)
             return following, (emit(record) if emit is not None else None)
 
-        return jax.lax.scan(body, start, jax.random.split(key, steps))
+        # Step indices, not a [T, 2] key array: nothing of size T is materialised but the output.
+        indices = jnp.asarray(first_step, jnp.int32) + jnp.arange(steps, dtype=jnp.int32)
+        return jax.lax.scan(body, start, indices)
 
     return run
 
@@ -238,24 +257,87 @@ def first_done_step(done: jax.Array) -> jax.Array:
     return jnp.where(hit, jnp.argmax(done, axis=0) + 1, steps).astype(jnp.int32)
 
 
+DEFAULT_CHUNK = 1024
+
+
 def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = None, params_axis: Optional[int] = None,
-                    emit: Optional[Callable[[StepRecord], Any]] = None):
-    """A jitted ``run(params, env_params, tables, keys [B]) -> (metrics, done_step, emitted)``.
+                    emit: Optional[Callable[[StepRecord], Any]] = None, chunk: int = DEFAULT_CHUNK):
+    """``run(params, env_params, tables, keys [B]) -> (metrics, done_step, emitted)``, streamed in chunks.
 
     One episode (``steps``, default the env's ``max_steps``) on each of the instances named by
     ``keys`` (:func:`reset_episodes`); ``metrics`` are :meth:`env.environment.Environment.metrics`
-    of the final states (``[B]`` per name), ``done_step [B]`` the step each episode ended on
-    (``mapf`` episodes may end early and then keep stepping with every agent on its goal).
+    of the final states (``[B]`` per name), ``done_step [B]`` int32 the step count after which
+    each episode first reported ``done`` (T if never; ``mapf`` episodes may end early and then
+    keep stepping with every agent on its goal), ``emitted`` the ``emit`` values stacked to
+    ``[T, ...]`` (``None`` without ``emit``).
+
+    ``run`` is a host loop, not a jittable function: it resets the batch (one jitted program),
+    then runs the T steps as ``T // chunk`` calls of one jitted chunk of ``chunk`` steps and, if
+    ``chunk`` does not divide T, one call of a jitted remainder (so at most two rollout programs
+    are compiled, each once per ``run``; later calls reuse them), passing the step offset so the
+    keys are those of one T-step scan (see the module docstring): the results equal a one-scan
+    evaluation exactly. ``done_step`` is folded in chunk by chunk (a ``[B]`` carry), so without
+    ``emit`` memory does not grow with T; with ``emit`` the emitted values of every step are kept
+    (``T x`` their size). The chunks are dispatched asynchronously: the host does not wait
+    between them.
+
+    Args:
+      env, policy: the environment and a :class:`Policy`.
+      steps: T, steps of the episode (default ``env.config.max_steps``).
+      params_axis: ``None`` (one map) or 0 (``env_params`` and ``tables`` batched over B).
+      emit: ``StepRecord -> pytree`` kept for every step, or ``None``.
+      chunk: C >= 1, the most steps one compiled program runs.
     """
-    steps = env.config.max_steps if steps is None else steps
-    rollout = make_rollout(env, policy, steps, emit=lambda s: (s.done, emit(s) if emit else None),
-                           params_axis=params_axis)
+    steps = env.config.max_steps if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    chunk = min(int(chunk), steps)
+    full, rest = divmod(steps, chunk)
 
     @jax.jit
-    def run(params, env_params, tables, keys):
-        start, run_key = reset_episodes(env, policy, keys, env_params, params_axis)
-        final, (done, emitted) = rollout(params, env_params, tables, start, run_key)
-        metrics = jax.vmap(env.metrics, in_axes=(0, params_axis))(final.env, env_params)
-        return metrics, first_done_step(done), emitted
+    def start_of(env_params, keys):
+        return reset_episodes(env, policy, keys, env_params, params_axis)
 
+    def chunk_program(length: int):
+        rollout = make_rollout(env, policy, length, emit=lambda s: (s.done, emit(s) if emit else None),
+                               params_axis=params_axis)
+
+        @jax.jit
+        def run_chunk(params, env_params, tables, carry: RolloutState, run_key, first_step, done_step):
+            final, (done, emitted) = rollout(params, env_params, tables, carry, run_key, first_step)
+            # done [length, B] stays inside this program; only the [B] first-done step leaves it.
+            hit = jnp.any(done, axis=0)
+            here = (first_step + jnp.argmax(done, axis=0) + 1).astype(jnp.int32)
+            done_step = jnp.where(hit & (done_step == steps), here, done_step)
+            return final, done_step, emitted
+
+        return run_chunk
+
+    programs = {length: chunk_program(length) for length in {chunk, rest} if length}
+
+    @jax.jit
+    def metrics_of(final_env, env_params):
+        return jax.vmap(env.metrics, in_axes=(0, params_axis))(final_env, env_params)
+
+    def run(params, env_params, tables, keys):
+        carry, run_key = start_of(env_params, keys)
+        done_step = jnp.full((keys.shape[0],), steps, jnp.int32)  # T = "not done yet"
+        pieces = []
+        lengths = [chunk] * full + ([rest] if rest else [])
+        first = 0
+        for length in lengths:
+            carry, done_step, emitted = programs[length](params, env_params, tables, carry, run_key,
+                                                         jnp.int32(first), done_step)
+            if emit is not None:
+                pieces.append(emitted)
+            first += length
+        emitted = None
+        if emit is not None:
+            emitted = pieces[0] if len(pieces) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *pieces)
+        return metrics_of(carry.env, env_params), done_step, emitted
+
+    run.chunk = chunk  # C actually used (min(chunk, T))
+    run.programs = programs  # {length: jitted chunk}: at most two, for the chunk and the remainder
     return run

@@ -35,29 +35,77 @@ class PogemaScenario:
     lifelong: bool
 
 
-@functools.lru_cache(maxsize=8)
+_INT32 = np.iinfo(np.int32)
+
+
+def _cells(value, what: str) -> np.ndarray:
+    """``value`` (a list of ``[row, col]`` integer pairs) as ``[K, 2]`` int32, K >= 1.
+
+    Strict, because numpy's own conversion is not: it truncates floats (``2.5`` -> 2), takes
+    booleans as 0/1, and wraps integers beyond int32. Raises ``ValueError(what ...)``.
+    """
+    try:
+        # dtype=object keeps every element as YAML gave it (a mixed [0, true] would be ints).
+        arr = np.asarray(value, dtype=object)
+    except (ValueError, TypeError):
+        raise ValueError(f"{what} is not a list of [row, col] pairs") from None
+    if arr.ndim != 2 or arr.shape[1] != 2 or arr.shape[0] == 0:
+        raise ValueError(f"{what} is not a non-empty list of [row, col] pairs")
+    flat = arr.ravel().tolist()
+    if not all(type(x) is int for x in flat):  # bool, float, str, a nested list ...
+        raise ValueError(f"{what} holds non-integer coordinates")
+    if min(flat) < _INT32.min or max(flat) > _INT32.max:
+        raise ValueError(f"{what} holds a coordinate beyond 32 bits")
+    return np.asarray(flat, dtype=np.int32).reshape(-1, 2)
+
+
+def _file_key(path: str) -> tuple[str, int, int]:
+    """``(path, mtime ns, size)``: the caches below see a file rewritten in place as a new file."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return path, -1, -1  # the reader reports the missing file
+    return path, st.st_mtime_ns, st.st_size
+
+
 def load_pogema_scenarios(path: str) -> tuple[PogemaScenario, ...]:
-    """Parses (once per process; the files are megabytes) every scenario entry of ``path``."""
+    """Parses (once per file version per process; the files are megabytes) every scenario entry of ``path``.
+
+    Each entry needs ``map_name``, an integer ``seed``, ``agents_xy`` (N ``[row, col]`` integer
+    pairs) and ``targets_xy`` (N pairs, or N non-empty lists of pairs for lifelong files).
+    Raises:
+      InputError: one line naming the file and the scenario entry for anything else.
+    """
+    return _load_pogema_scenarios(*_file_key(path))
+
+
+@functools.lru_cache(maxsize=8)
+def _load_pogema_scenarios(path: str, mtime_ns: int, size: int) -> tuple[PogemaScenario, ...]:
     data = load_yaml(path)
     entries = data.get("scenarios") if isinstance(data, dict) else None
     if not isinstance(entries, dict) or not entries:
         raise InputError(f"{path}: no 'scenarios' mapping: not a POGEMA scenarios file")
     out = []
     for key, entry in entries.items():
+        if not isinstance(entry, dict) or not {"map_name", "seed", "agents_xy", "targets_xy"} <= set(entry):
+            raise InputError(f"{path}: scenario {key!r} is malformed (needs map_name, seed, agents_xy, targets_xy)")
+        seed = entry["seed"]
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise InputError(f"{path}: scenario {key!r}: seed must be an integer, got {seed!r}")
+        raw = entry["targets_xy"]
         try:
-            starts = np.asarray(entry["agents_xy"], dtype=np.int32).reshape(-1, 2)
-            raw = entry["targets_xy"]
-            lifelong = bool(raw) and isinstance(raw[0][0], list)
-            goals = tuple(np.asarray(g if lifelong else [g], dtype=np.int32).reshape(-1, 2) for g in raw)
-            scen = PogemaScenario(
-                name=str(key), map_name=str(entry["map_name"]), seed=int(entry["seed"]),
-                starts=starts, goals=goals, lifelong=lifelong,
-            )
-        except (KeyError, TypeError, ValueError, IndexError):
-            raise InputError(f"{path}: scenario {key!r} is malformed (needs map_name, seed, agents_xy, targets_xy)") from None
-        if len(scen.goals) != len(scen.starts):
-            raise InputError(f"{path}: scenario {key!r} has {len(scen.starts)} starts but {len(scen.goals)} goal lists")
-        out.append(scen)
+            starts = _cells(entry["agents_xy"], "agents_xy")
+            if not isinstance(raw, list) or not raw:
+                raise ValueError("targets_xy is not a non-empty list")
+            # Lifelong files give each agent a list of pairs; one-shot files one pair.
+            lifelong = isinstance(raw[0], list) and bool(raw[0]) and isinstance(raw[0][0], list)
+            goals = tuple(_cells(g if lifelong else [g], f"targets_xy entry {i}") for i, g in enumerate(raw))
+        except ValueError as e:
+            raise InputError(f"{path}: scenario {key!r}: {e}") from None
+        if len(goals) != len(starts):
+            raise InputError(f"{path}: scenario {key!r} has {len(starts)} starts but {len(goals)} goal lists")
+        out.append(PogemaScenario(name=str(key), map_name=str(entry["map_name"]), seed=seed,
+                                  starts=starts, goals=goals, lifelong=lifelong))
     return tuple(out)
 
 
@@ -90,8 +138,12 @@ def pogema_instance(
     return maps[map_name], instance
 
 
-@functools.lru_cache(maxsize=8)
 def _maps(path: str) -> dict:
+    return _maps_of(*_file_key(path))
+
+
+@functools.lru_cache(maxsize=8)
+def _maps_of(path: str, mtime_ns: int, size: int) -> dict:
     return load_pogema_maps_yaml(path)
 
 

@@ -60,6 +60,14 @@ class EnvConfig:
       order_rate: seeded MAPD order stream: new orders released per step (fractions
         accumulate); 0 releases an unlimited backlog, so a free agent always finds an order.
       initial_orders: seeded stream with ``order_rate > 0``: orders released at step 0.
+      max_goal_cells: bound on the goal set of ``mapf``/``lmapf`` with sampled goals (the
+        ``[G, H, W]`` distance table grows with G: every free cell of a 300x300 room is 30 GiB).
+        0 keeps every goal-eligible cell (G = all of them). A positive value, when the map has
+        more eligible cells, keeps that many, spread evenly over the map by a fixed rule
+        (:func:`env.analysis.spread_cells`: a stride along a Hilbert curve), so a map and a value
+        always give the same goal set. Instances with their own goals and ``mapd`` ignore it.
+        ``mapf`` needs it to be 0 or at least ``num_agents`` (one distinct goal per agent);
+        that is checked where the goal set is built (:class:`env.environment.Environment`).
     """
 
     num_agents: int = 8
@@ -73,6 +81,7 @@ class EnvConfig:
     collision_penalty: float = -2.0
     order_rate: float = 0.0
     initial_orders: int = 0
+    max_goal_cells: int = 0
 
     def __post_init__(self):
         from env.errors import InputError
@@ -87,6 +96,11 @@ class EnvConfig:
             (0.0 <= self.reward_alpha <= 1.0, f"reward_alpha must be in [0, 1], got {self.reward_alpha}"),
             (self.order_rate >= 0.0, f"order_rate must be >= 0, got {self.order_rate}"),
             (self.initial_orders >= 0, f"initial_orders must be >= 0, got {self.initial_orders}"),
+            (
+                isinstance(self.max_goal_cells, (int, np.integer)) and not isinstance(self.max_goal_cells, bool)
+                and self.max_goal_cells >= 0,
+                f"max_goal_cells must be an integer >= 0 (0 = every eligible cell), got {self.max_goal_cells!r}",
+            ),
         )
         for ok, message in checks:
             if not ok:

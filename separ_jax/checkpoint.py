@@ -63,7 +63,8 @@ def save(path: str, tree, meta: dict) -> None:
 
 
 def read_meta(path: str) -> dict:
-    """The metadata of a checkpoint file (validates the format)."""
+    """The metadata of a checkpoint file: a dict (validates the format; what the dict must hold
+    is the reader's to check, e.g. :func:`separ_jax.driver.load_policy`)."""
     return _read(path)[0]
 
 
@@ -83,6 +84,8 @@ def _read(path: str) -> tuple[dict, dict]:
             raise ValueError
         meta = json.loads(payload["meta"])
         leaves = payload["leaves"]
+        if not isinstance(meta, dict) or not isinstance(leaves, dict):
+            raise ValueError  # readers index both: anything else is not one of ours
     except Exception:
         raise InputError(f"{path}: not a separ-jax checkpoint, or the file is corrupt") from None
     return meta, leaves
@@ -99,7 +102,9 @@ def load(path: str, template) -> tuple[Any, dict]:
         raise InputError(f"{path}: checkpoint has {len(leaves)} arrays, this model/config expects {len(named)} (another model shape?)")
     restored = []
     for i, (name, want) in enumerate(named):
-        got = leaves[str(i)]
+        got = leaves.get(str(i))
+        if not hasattr(got, "shape") or not hasattr(got, "dtype"):
+            raise InputError(f"{path}: not a separ-jax checkpoint, or the file is corrupt (array {i} is missing)")
         # The template may hold arrays or shapes only (jax.ShapeDtypeStruct, from jax.eval_shape).
         if not hasattr(want, "dtype"):
             want = np.asarray(want)

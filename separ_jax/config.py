@@ -3,7 +3,10 @@
 One loader serves the CLI and the library: :func:`resolve_config` starts from a preset, applies
 a TOML file (sections = the nested dataclasses), then ``key=value`` overrides with dotted keys
 (``ppo.lr=3e-4``, ``env.num_agents=16``). Every field is read by the training code; unknown keys,
-wrong types and bad values are one-line :class:`env.errors.InputError` messages naming the key.
+wrong types and bad values are one-line :class:`env.errors.InputError` messages naming the key;
+every float value must be finite (``inf``, ``nan`` and TOML's overflowing ``1e400`` are refused
+for every key, from every source: presets, TOML files, ``--set``, checkpoint metadata). A config
+file must be UTF-8 TOML.
 The resolved config is written to the run directory as TOML (:func:`to_toml`), and reloads to
 the identical value.
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import tomllib
 import types
 import typing
@@ -218,13 +222,26 @@ def _coerce(key: str, value: Any, kind: Any) -> Any:
                 if text.lower() not in ("true", "false", "1", "0"):
                     raise ValueError
                 return text.lower() in ("true", "1")
-            return kind(text) if kind is float else int(text)
+            parsed = float(text) if kind is float else int(text)
         except ValueError:
             raise InputError(f"config: {key} must be {kind.__name__}, got {value!r}") from None
+        return _finite(key, parsed)  # outside the try: InputError is a ValueError
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an int too large for a float (10**400) is as infinite as 1e400
+            raise InputError(f"config: {key} must be a finite float, got an integer too large for a float") from None
     if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
         raise InputError(f"config: {key} must be {kind.__name__}, got {value!r}")
+    return _finite(key, value)
+
+
+def _finite(key: str, value: Any) -> Any:
+    # No config value means anything as inf or nan: a range check alone would pass inf
+    # (``inf > 0``) and turn nan into a confusing "must be positive"; training would then
+    # produce non-finite updates at once. One check here covers every float key, env.* included.
+    if isinstance(value, float) and not math.isfinite(value):
+        raise InputError(f"config: {key} must be a finite float, got {value}")
     return value
 
 
@@ -303,7 +320,10 @@ def parse_set(items: list[str]) -> dict[str, str]:
 
 
 def load_toml(path: str) -> dict[str, Any]:
-    """A TOML config file flattened to dotted keys."""
+    """A TOML config file flattened to dotted keys.
+
+    A missing, unreadable, non-UTF-8 or malformed file is a one-line InputError naming it.
+    """
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)
@@ -311,6 +331,8 @@ def load_toml(path: str) -> dict[str, Any]:
         raise InputError(f"{path}: no such file") from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"{path}: malformed TOML ({e})") from None
+    except UnicodeDecodeError as e:  # tomllib decodes the bytes itself; TOML is UTF-8 only
+        raise InputError(f"{path}: not a UTF-8 text file (TOML must be UTF-8; bad byte at offset {e.start})") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror})") from None
 

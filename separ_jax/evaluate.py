@@ -37,17 +37,22 @@ def separ_policy(config: TrainConfig, env: Environment, mode: str) -> SeparPolic
 
 
 def policy_rollout(config: TrainConfig, env: Environment, greedy: bool, episodes: int | None = None):
-    """A jitted ``run(params, env_params, tables, keys [B]) -> metrics`` of the trained policy:
-    one episode per key, metrics ``[B]`` per name (see :meth:`Environment.metrics`).
-    ``episodes`` is unused (the batch is ``keys``'s length); kept for callers that pass it."""
+    """``run(params, env_params, tables, keys [B]) -> metrics`` of the trained policy: one
+    episode per key, metrics ``[B]`` per name (see :meth:`Environment.metrics`).
+
+    ``run`` is :func:`env.rollout.make_evaluation`'s host loop over jitted chunks (memory does
+    not grow with the episode length), so call it directly; do not wrap it in ``jax.jit``. Its
+    programs are compiled on the first call and reused by later ones. ``episodes`` is unused
+    (the batch is ``keys``'s length); kept for callers that pass it."""
     evaluation = make_evaluation(env, separ_policy(config, env, "greedy" if greedy else "sample"))
-    return jax.jit(lambda params, env_params, tables, keys: evaluation(params, env_params, tables, keys)[0])
+    return lambda params, env_params, tables, keys: evaluation(params, env_params, tables, keys)[0]
 
 
 def expert_rollout(env: Environment, episodes: int | None = None):
-    """A jitted ``run(env_params, keys [B]) -> metrics`` of PIBT, one episode per key."""
+    """``run(env_params, keys [B]) -> metrics`` of PIBT, one episode per key (a chunked host
+    loop like :func:`policy_rollout`'s: call it directly, not under ``jax.jit``)."""
     evaluation = make_evaluation(env, PIBTPolicy(env.num_agents))
-    return jax.jit(lambda env_params, keys: evaluation(None, env_params, None, keys)[0])
+    return lambda env_params, keys: evaluation(None, env_params, None, keys)[0]
 
 
 def _timed(run, *args, steps: int) -> dict:
@@ -62,11 +67,12 @@ def _timed(run, *args, steps: int) -> dict:
 
 def compare_with_expert(config: TrainConfig, params, grid_map: GridMap | None = None, agents: int | None = None,
                         steps: int | None = None, episodes: int = 4, seed: int = 0, task: str | None = None,
-                        collision: str | None = None) -> dict:
+                        collision: str | None = None, max_goal_cells: int | None = None) -> dict:
     """The policy (greedy and sampled) and the PIBT expert on the same instances.
 
     Instances are the ``episodes`` keys of ``seed`` (:func:`env.rollout.reset_episodes`).
-    Defaults: the training map, agent count, episode length and task. Returns
+    Defaults: the training map, agent count, episode length, task, collision rule and goal-set
+    bound (``max_goal_cells``, where :class:`env.types.EnvConfig` has it). Returns
     ``{"greedy": metrics, "sampled": metrics, "expert": metrics, "fraction_of_expert": x}``
     where metrics hold ``throughput, deliveries_per_step, collisions, ms_per_step`` (episode
     means) and x = greedy throughput / expert throughput.
@@ -76,7 +82,8 @@ def compare_with_expert(config: TrainConfig, params, grid_map: GridMap | None = 
     grid_map = grid_map if grid_map is not None else load_map(config.env.map)
     env_cfg = dataclasses.replace(config.env.env_config(), num_agents=agents or config.env.num_agents,
                                   max_steps=steps or config.env.max_steps, **({"task": task} if task else {}),
-                                  **({"collision": collision} if collision else {}))
+                                  **({"collision": collision} if collision else {}),
+                                  **({"max_goal_cells": max_goal_cells} if max_goal_cells is not None else {}))
     env = Environment(grid_map, env_cfg)
     tables = make_observation_tables(env)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)

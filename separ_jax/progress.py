@@ -57,7 +57,8 @@ class Progress:
 
 
 class MetricsWriter:
-    """Appends JSON lines to ``path``; ``truncate_after(k)`` keeps iterations <= k only."""
+    """Appends JSON lines to ``path``; ``truncate_after(k)`` keeps iterations <= k only
+    (``truncate_after(0)`` empties the file: a run resumed before its first checkpoint starts clean)."""
 
     def __init__(self, path: str):
         self.path = path
@@ -67,13 +68,17 @@ class MetricsWriter:
         if not os.path.exists(self.path):
             return
         kept = []
-        with open(self.path, encoding="utf-8") as f:
+        # errors="replace": a byte torn by a kill must end the kept part, not raise.
+        with open(self.path, encoding="utf-8", errors="replace") as f:
             for line in f:
                 try:
-                    if json.loads(line).get("iteration", 0) <= iteration:
-                        kept.append(line if line.endswith("\n") else line + "\n")
+                    row = json.loads(line)
                 except json.JSONDecodeError:
                     break  # a line torn by a kill: everything after it is gone too
+                if not isinstance(row, dict) or not isinstance(row.get("iteration"), int):
+                    break  # not a row of ours: nothing from here on can be trusted either
+                if row["iteration"] <= iteration:
+                    kept.append(line if line.endswith("\n") else line + "\n")
         atomic_write_text(self.path, "".join(kept))
 
     def write(self, rows: list[dict]) -> None:

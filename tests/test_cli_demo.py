@@ -89,9 +89,89 @@ def test_more_agents_than_free_cells(capsys, tmp_path):
 @pytest.mark.parametrize("flag", ["--agents", "--steps", "--batch"])
 def test_non_positive_sizes(capsys, flag):
     status, _, err = run_cli(capsys, "demo", flag, "0")
-    assert_one_line_error(status, err, flag)
+    assert_one_line_error(status, err, flag, "got 0")
+
+
+@pytest.mark.parametrize("argv, fragments", [
+    (["--steps", "2000000000"], ("--steps", "1..10000000")),
+    (["--batch", "99999999999"], ("--batch", "1..4096")),
+    (["--agents", "32768", "--batch", "64"], ("agent slots", "--batch")),
+    (["--seed", str(2**32)], ("--seed", "0..4294967295")),
+    (["--max-goal-cells", "-1"], ("--max-goal-cells", "0..16777216")),
+])
+def test_counts_out_of_range_are_one_line(capsys, argv, fragments):
+    status, _, err = run_cli(capsys, "demo", *argv)
+    assert_one_line_error(status, err, *fragments)
 
 
 def test_argparse_errors_are_one_line_too(capsys):
     status, _, err = run_cli(capsys, "demo", "--agents", "many")
     assert_one_line_error(status, err, "--agents")
+
+
+@pytest.mark.parametrize("row, fragments", [
+    # Found by tests/test_fuzz_cli.py: these were OverflowError tracebacks.
+    ("99999999999999999999,0,2,4", ("line 1", "pickup (99999999999999999999, 0) is outside the 3x5 map")),
+    ("0,0,2,4,99999999999999999999", ("line 1", "release step must be in 0..2147483647")),
+])
+def test_huge_order_fields_are_one_line(capsys, tmp_path, row, fragments):
+    (tmp_path / "room.txt").write_text(".....\n.#.#.\n.....\n")
+    orders = tmp_path / "orders.csv"
+    orders.write_text(row + "\n")
+    status, _, err = run_cli(capsys, "demo", "--map", str(tmp_path / "room.txt"), "--agents", "1", "--orders", str(orders))
+    assert_one_line_error(status, err, *fragments)
+
+
+@pytest.mark.parametrize("agents_xy, fragments", [
+    # Found by tests/test_fuzz_cli.py: an OverflowError traceback, and silent truncation/wrapping.
+    ("[[0, 99999999999999999999], [1, 4]]", ("Scenario-0", "agents_xy", "beyond 32 bits")),
+    ("[[0, 1099511627776], [1, 4]]", ("Scenario-0", "agents_xy", "beyond 32 bits")),
+    ("[[0, 0.5], [1, 4]]", ("Scenario-0", "agents_xy", "non-integer")),
+    ("[[0, true], [1, 4]]", ("Scenario-0", "agents_xy", "non-integer")),
+    ("[[0, 0], [1]]", ("Scenario-0", "agents_xy", "pairs")),
+])
+def test_bad_scenario_coordinates_are_one_line(capsys, tmp_path, agents_xy, fragments):
+    (tmp_path / "maps.yaml").write_text(SPLIT_MAPS)
+    scen = tmp_path / "s-scenarios.yaml"
+    scen.write_text(SCENARIO.replace("[[0, 0], [1, 4]]", agents_xy))
+    status, _, err = run_cli(capsys, "demo", "--scenario", str(scen), "--scenario-map", "split", "--agents", "2",
+                             "--task", "mapf", "--steps", "2", "--batch", "1")
+    assert_one_line_error(status, err, *fragments)
+
+
+def test_a_scenario_file_rewritten_in_place_is_read_again(capsys, tmp_path):
+    # The parse cache is keyed on the file's version, not its path alone.
+    (tmp_path / "maps.yaml").write_text(SPLIT_MAPS)
+    scen = tmp_path / "s-scenarios.yaml"
+    scen.write_text(SCENARIO)
+    argv = ["demo", "--scenario", str(scen), "--scenario-map", "split", "--agents", "2", "--task", "mapf",
+            "--steps", "2", "--batch", "1"]
+    run_cli(capsys, *argv)
+    scen.write_text(SCENARIO.replace("seed: 0", "seed: 5"))
+    status, _, err = run_cli(capsys, *argv)
+    assert_one_line_error(status, err, "no scenario for map 'split' with seed 0")
+
+
+def test_max_goal_cells_reaches_the_env_config():
+    import dataclasses
+
+    from env.types import EnvConfig
+    from separ_jax.cli import build_parser
+    from separ_jax.commands.env_args import env_config_from_args
+
+    if "max_goal_cells" not in {f.name for f in dataclasses.fields(EnvConfig)}:
+        pytest.skip("EnvConfig has no max_goal_cells")
+    args = build_parser().parse_args(["demo", "--task", "lmapf", "--max-goal-cells", "40"])
+    assert env_config_from_args(args).max_goal_cells == 40
+    assert env_config_from_args(build_parser().parse_args(["demo"])).max_goal_cells == 0
+
+
+def test_help_shows_every_count_range(capsys):
+    assert run_cli(capsys, "demo", "--help")[0] == 0
+    for command in ("render", "model-info"):
+        assert run_cli(capsys, command, "--help")[0] == 0
+    status, out, _ = run_cli(capsys, "demo", "--help")
+    text = " ".join(out.split())
+    for fragment in ("(1..32768; default: 64)", "(1..10000000; default: 256)", "(0..4294967295; default: 0)",
+                     "(1..4096; default: 16)", "(0..16777216; default: 0)"):
+        assert fragment in text, fragment

@@ -59,9 +59,18 @@ def test_expert_mapf_text_reports_success_soc_makespan(capsys, tmp_path):
     [
         (["--map", "no_such_map", "--agents", "4", "--steps", "8"], "no_such_map"),
         (["--map", "warehouse_tiny", "--agents", "500", "--steps", "8"], "500 agents"),
-        (["--map", "warehouse_tiny", "--agents", "0", "--steps", "8"], "--agents: must be a positive integer"),
-        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "0"], "--steps: must be a positive integer"),
+        (["--map", "warehouse_tiny", "--agents", "0", "--steps", "8"], "--agents: must be an integer in 1..32768, got 0"),
+        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "0"], "--steps: must be an integer in 1..10000000, got 0"),
         (["--map", "warehouse_tiny", "--agents", "4", "--steps", "8", "--episodes", "0"], "--episodes"),
+        # Counts far out of range: one line before any allocation (was an OverflowError
+        # traceback, or gigabytes of done flags with no output).
+        (["--map", "warehouse_small", "--agents", "4", "--steps", "99999999999"], "--steps: must be an integer in 1..10000000"),
+        (["--map", "warehouse_small", "--agents", "99999999999", "--steps", "8"], "--agents: must be an integer in 1..32768"),
+        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "8", "--episodes", "5000"], "--episodes: must be an integer in 1..4096"),
+        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "8", "--seed", "-1"], "--seed: must be an integer in 0..4294967295"),
+        (["--map", "warehouse_tiny", "--agents", "4", "--steps", "8", "--seed", str(2**32)], "--seed"),
+        (["--map", "warehouse_tiny", "--agents", "4096", "--steps", "8", "--episodes", "4096"], "agent slots"),
+        (["--checkpoint", "nowhere", "--map", "warehouse_tiny", "--agents", "4", "--steps", str(10**8)], "--steps"),
         (["--policy", "greedy", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "--policy"),
         (["--agents", "4", "--steps", "8"], "--map"),
     ],
@@ -83,3 +92,19 @@ def test_mapd_on_a_map_without_stations_is_an_input_error(capsys, tmp_path):
     grid.write_text("....\n....\n")
     status, out, err = run_cli(capsys, "--map", str(grid), "--agents", "2", "--steps", "4")
     assert status == 2 and len(err.strip().splitlines()) == 1 and "mapd" in err
+
+
+def test_every_count_documents_its_range_in_help(capsys):
+    assert main(["eval", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for fragment in ("(1..32768)", "(1..10000000)", "(0..4294967295; default: 0)", "(1..4096; default: 1)"):
+        assert fragment in text, fragment
+
+
+def test_a_long_expert_evaluation_streams_in_chunks(capsys):
+    # 2,500 steps = two 1,024-step chunks and a remainder: the same report shape as one scan.
+    status, out, err = run_cli(capsys, "--policy", "expert", "--map", "warehouse_tiny", "--agents", "4",
+                               "--steps", "2500", "--task", "lmapf", "--json")
+    assert status == 0, err
+    report = json.loads(out)
+    assert report["steps"] == 2500 and report["throughput"] > 0 and report["collisions"] == 0

@@ -158,6 +158,12 @@ def test_building_the_parser_does_not_import_jax():
         (["num_envs=3"], "divisible by ppo.minibatches"),
         (["loss.rl_weight=0", "loss.bc_weight=0", "loss.bc_weight_final=0"], "nothing to learn"),
         (["noequals"], "expected key=value"),
+        # Every float key must be finite, the env's included, before any range check runs.
+        (["ppo.lr=inf"], "config: ppo.lr must be a finite float, got inf"),
+        (["ppo.max_grad_norm=nan"], "config: ppo.max_grad_norm must be a finite float, got nan"),
+        (["ppo.lr=1e400"], "config: ppo.lr must be a finite float, got inf"),
+        (["env.reward_alpha=nan"], "config: env.reward_alpha must be a finite float"),
+        (["env.step_penalty=-inf"], "config: env.step_penalty must be a finite float"),
     ],
 )
 def test_bad_overrides(overrides, message):
@@ -175,6 +181,18 @@ def test_unknown_preset_and_bad_file(tmp_path):
         resolve_config("demo", str(bad), None)
     with pytest.raises(InputError, match="nope.toml: no such file"):
         resolve_config("demo", str(tmp_path / "nope.toml"), None)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe")
+    with pytest.raises(InputError, match="binary.toml: not a UTF-8 text file"):
+        resolve_config("demo", str(binary), None)
+    for text, key in (("[ppo]\nlr = 1e400\n", "ppo.lr"), ("[ppo]\nclip = nan\n", "ppo.clip"),
+                      ("[ppo]\nlr = 1" + "0" * 400 + "\n", "ppo.lr"), ("[env]\nstep_penalty = -inf\n", "env.step_penalty")):
+        huge = tmp_path / "huge.toml"
+        huge.write_text(text)
+        with pytest.raises(InputError, match=f"config: {key} must be a finite float"):
+            resolve_config("demo", str(huge), None)
+    # A huge but finite value is a valid float (what tests/test_train.py provokes non-finite updates with).
+    assert resolve_config("demo", None, ["ppo.lr=1e30"]).ppo.lr == 1e30
 
 
 @pytest.mark.parametrize("argv", [["--set", "ppo.lrr=1"], ["--preset", "nope"], ["--set", "env.fov=4"],

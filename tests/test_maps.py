@@ -181,9 +181,34 @@ def test_pogema_unknown_character(tmp_path):
 def test_yaml_entry_with_bad_row_names_file_and_entry(tmp_path):
     p = tmp_path / "maps.yaml"
     p.write_text('"good": |-\n  ..\n  ..\n"bad": |-\n  ..\n  .\n')
+    assert load_map(f"{p}:good").obstacles.shape == (2, 2)  # only the entry asked for is validated
     with pytest.raises(InputError) as e:
-        load_map(f"{p}:good")  # the whole file is validated when read
-    assert_one_line_input_error(e, "maps.yaml", "bad", "line 6")
+        load_map(f"{p}:bad")
+    assert_one_line_input_error(e, "maps.yaml:bad", "line 6")
+    with pytest.raises(InputError) as e:
+        load_pogema_maps_yaml(str(p))  # reading every map still validates every entry
+    assert_one_line_input_error(e, "maps.yaml:bad", "line 6")
+
+
+def test_yaml_bad_entry_does_not_break_the_others(tmp_path, capsys):
+    """An entry with no free cell (or no grid at all) fails only when it is the one asked for."""
+    from cli_helpers import assert_one_line_error, run_cli
+
+    p = tmp_path / "maps.yaml"
+    p.write_text('"dis": |-\n  .#.\n  ...\n"solid": |-\n  ##\n  ##\n"number": 7\n')
+    m = load_map(f"{p}:dis")
+    assert m.name.endswith("maps.yaml:dis") and m.num_free == 5
+    status, out, err = run_cli(capsys, "map-info", f"{p}:dis", "--json")
+    assert status == 0 and err == "" and '"free_cells": 5' in out
+    with pytest.raises(InputError) as e:
+        load_map(f"{p}:solid")
+    msg = assert_one_line_input_error(e, "maps.yaml:solid", "no free cell")
+    assert "dis" not in msg.replace(str(tmp_path), "")
+    status, _, err = run_cli(capsys, "map-info", f"{p}:solid")
+    assert_one_line_error(status, err, "maps.yaml:solid", "no free cell")
+    with pytest.raises(InputError) as e:
+        load_map(f"{p}:number")
+    assert_one_line_input_error(e, "maps.yaml", "'number'", "not a grid string")
 
 
 def test_movingai_wrong_row_length(tmp_path):

@@ -127,3 +127,95 @@ def test_random_policy_draws_differ_per_step_and_stay_in_range(env):
     actions = np.asarray(actions)
     assert actions.shape == (6, 2, N) and actions.min() >= 0 and actions.max() <= 4
     assert len({a.tobytes() for a in actions}) > 1
+
+
+def test_fold_in_step_keys_equal_the_old_split_keys():
+    # The engine's step t key is fold_in(key, t); with partitionable threefry (jax's default)
+    # that is bit-identical to split(key, T)[t], the keys of the one-scan engine before it.
+    assert jax.config.jax_threefry_partitionable
+    for key in (jax.random.PRNGKey(11), jax.random.key(11)):
+        split = jax.random.split(key, 23)
+        folded = jax.vmap(lambda t: jax.random.fold_in(key, t))(jnp.arange(23, dtype=jnp.int32))
+        np.testing.assert_array_equal(jax.random.key_data(split), jax.random.key_data(folded))
+
+
+def test_a_rollout_run_in_chunks_equals_one_scan(env):
+    policy = RandomPolicy(N)
+    start, key = reset_episodes(env, policy, jax.random.split(jax.random.PRNGKey(4), 2), env.params)
+    emit = lambda s: s.actions
+    one_final, one_actions = jax.jit(make_rollout(env, policy, 10, emit=emit))(None, env.params, None, start, key)
+    chunk = jax.jit(make_rollout(env, policy, 5, emit=emit))
+    mid, first = chunk(None, env.params, None, start, key, 0)
+    final, second = chunk(None, env.params, None, mid, key, 5)
+    assert trees_equal(final, one_final)
+    np.testing.assert_array_equal(np.concatenate([first, second]), one_actions)
+
+
+def _one_scan_evaluation(env, policy, steps, emit=None):
+    """The pre-chunking evaluation: every step in one jitted scan with ``done [T, B]`` stacked."""
+    from env.rollout import first_done_step
+
+    rollout = make_rollout(env, policy, steps, emit=lambda s: (s.done, emit(s) if emit else None))
+
+    @jax.jit
+    def run(env_params, keys):
+        start, run_key = reset_episodes(env, policy, keys, env_params)
+        final, (done, emitted) = rollout(None, env_params, None, start, run_key)
+        return jax.vmap(env.metrics, in_axes=(0, None))(final.env, env_params), first_done_step(done), emitted
+
+    return run
+
+
+@pytest.mark.parametrize("task", ["mapd", "mapf"])
+def test_a_chunked_evaluation_equals_the_one_scan_evaluation(task):
+    # chunk 4 does not divide 23 steps: five chunks of 4 and a remainder of 3. mapf episodes
+    # end early (done_step < T), which must be found in whichever chunk it falls.
+    steps = 23
+    env = Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=N, max_steps=steps, task=task))
+    keys = jax.random.split(jax.random.PRNGKey(9), 3)
+    emit = lambda s: s.state.positions
+    for policy in (PIBTPolicy(N), RandomPolicy(N)):
+        want_metrics, want_done, want_positions = _one_scan_evaluation(env, policy, steps, emit)(env.params, keys)
+        run = make_evaluation(env, policy, emit=emit, chunk=4)
+        assert sorted(run.programs) == [3, 4]
+        metrics, done_step, positions = run(None, env.params, None, keys)
+        assert trees_equal(metrics, want_metrics)
+        np.testing.assert_array_equal(done_step, want_done)
+        np.testing.assert_array_equal(positions, want_positions)
+        _, plain_done, nothing = make_evaluation(env, policy, chunk=4)(None, env.params, None, keys)
+        assert nothing is None
+        np.testing.assert_array_equal(plain_done, want_done)
+        if task == "mapf" and isinstance(policy, PIBTPolicy):
+            assert np.any(np.asarray(want_done) < steps)  # the early end was exercised
+
+
+def test_evaluation_memory_does_not_grow_with_the_episode_length(env):
+    # Steps = 10 * chunk + 3 compile two rollout programs (chunk, remainder), each once, whose
+    # sizes do not depend on the episode length: memory is that of one chunk.
+    traces = []
+    policy = PIBTPolicy(N)
+
+    class Counting(PIBTPolicy):
+        def act(self, *args, **kw):
+            traces.append(1)
+            return policy.act(*args, **kw)
+
+    chunk = 4
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    sizes = {}
+    for steps in (10 * chunk + 3, 30 * chunk + 3):
+        traces.clear()
+        long = Environment(env.grid_map, EnvConfig(num_agents=N, max_steps=steps, task="lmapf"))
+        run = make_evaluation(long, Counting(N), chunk=chunk)
+        for seed in range(2):
+            _, done_step, _ = run(None, long.params, None, jax.random.split(jax.random.PRNGKey(seed), 2))
+        np.testing.assert_array_equal(done_step, [steps, steps])
+        assert len(traces) <= 2 and sorted(run.programs) == [3, chunk]
+        start, run_key = reset_episodes(long, policy, keys, long.params)
+        done0 = jnp.full((2,), steps, jnp.int32)
+        compiled = run.programs[chunk].lower(None, long.params, None, start, run_key, jnp.int32(0), done0).compile()
+        analysis = compiled.memory_analysis()
+        if analysis is None:
+            pytest.skip("this backend reports no memory analysis")
+        sizes[steps] = (analysis.output_size_in_bytes, analysis.temp_size_in_bytes)
+    assert len(set(sizes.values())) == 1, sizes

@@ -108,9 +108,14 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monk
 
 
 def test_real_non_finite_updates_are_refused(tmp_path):
-    # An infinite learning rate makes every update non-finite: training stops at once.
-    with pytest.raises(NonFiniteLoss, match="iteration 1"):
-        run_training(smoke("ppo.lr=inf"), str(tmp_path / "inf"), log=quiet, progress_stream=open(os.devnull, "w"))
+    # The config refuses lr=inf, so a huge finite learning rate provokes the real thing (no
+    # monkeypatching): Adam's first step moves every parameter by ~1e30, still finite, and the
+    # next iteration's losses overflow. Training stops there, keeping iteration 1's checkpoint.
+    out = str(tmp_path / "huge")
+    with pytest.raises(NonFiniteLoss, match="iteration 2"):
+        run_training(smoke("ppo.lr=1e30"), out, log=quiet, progress_stream=open(os.devnull, "w"))
+    assert checkpoint.read_meta(out)["iteration"] == 1
+    assert [r["iteration"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
 
 
 def test_checkpoint_of_another_shape_and_corrupt_files(tmp_path, trainer):

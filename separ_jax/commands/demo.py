@@ -11,7 +11,8 @@ import argparse
 import json
 import time
 
-from separ_jax.commands.env_args import add_env_arguments, check_env_args, env_config_from_args
+from separ_jax.commands.env_args import (RANGES, add_env_arguments, check_agent_slots, check_count, check_env_args,
+                                        env_config_from_args, ranged_help)
 
 
 def register(subparsers) -> None:
@@ -19,7 +20,8 @@ def register(subparsers) -> None:
                               description=__doc__.split("\n\n")[0])
     add_env_arguments(p, map_default="warehouse_small", agents_default=64, steps_default=256,
                       seed_help="PRNG seed of starts, goals, orders and the random actions")
-    p.add_argument("--batch", type=int, default=16, help="environments run in parallel (default: %(default)s)")
+    p.add_argument("--batch", type=int, default=16, metavar="B",
+                   help=ranged_help("environments run in parallel; agents x batch <= 2^20", *RANGES["batch"], 16))
     p.add_argument("--orders", metavar="CSV", help="MAPD order file (pickup_row,pickup_col,drop_row,drop_col[,release])")
     p.add_argument("--scenario", metavar="YAML", help="POGEMA *-scenarios.yaml to take starts and goals from")
     p.add_argument("--scenario-map", metavar="NAME", help="map name of the scenario entry (its maps.yaml sits beside it)")
@@ -28,6 +30,11 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # The counts first: before importing jax, and before the scenario, which reads --agents.
+    check_env_args(args)
+    check_count("--batch", args.batch, *RANGES["batch"])
+    check_agent_slots(args.agents, args.batch, "--batch")
+
     import jax
     import jax.numpy as jnp
 
@@ -37,9 +44,6 @@ def run(args: argparse.Namespace) -> int:
     from env.orders import load_orders_csv
     from env.scenarios import pogema_instance
 
-    check_env_args(args)  # before the scenario, which reads --agents
-    if args.batch < 1:
-        raise InputError(f"--batch: must be a positive integer, got {args.batch}")
     instance = None
     if args.scenario:
         if not args.scenario_map:

@@ -9,7 +9,8 @@ beside the expert on the same instances: :func:`separ_jax.evaluate.compare_with_
 ``--policy`` and ``--checkpoint`` exclude each other.
 
 Reported (means over ``--episodes`` environments rolled out in parallel, one episode each on
-the instances of ``--seed``: one jitted rollout of :mod:`env.rollout`): ``throughput`` (goals reached per step; MAPD
+the instances of ``--seed``: :func:`env.rollout.make_evaluation`, jitted chunks of at most 1,024
+steps, so memory does not grow with ``--steps``): ``throughput`` (goals reached per step; MAPD
 counts pickups and drop-offs), ``deliveries_per_step``, ``collisions`` (blocked moves per
 episode), ``ms_per_step`` (wall-clock milliseconds per environment step after compilation:
 rollout time / (steps × episodes)), and for ``mapf`` ``success`` (fraction of episodes with
@@ -22,7 +23,8 @@ import argparse
 import json
 from typing import TYPE_CHECKING
 
-from separ_jax.commands.env_args import add_env_arguments, check_env_args, env_config_from_args
+from separ_jax.commands.env_args import (RANGES, add_env_arguments, check_agent_slots, check_count, check_env_args,
+                                        env_config_from_args, ranged_help)
 
 if TYPE_CHECKING:
     from env.types import EnvConfig
@@ -47,17 +49,22 @@ def register(subparsers) -> None:
                              "sampled, beside the expert, on the same instances")
     add_env_arguments(p, map_default=None, agents_default=None, steps_default=None,
                       seed_help="PRNG seed of starts, goals and orders")
-    p.add_argument("--episodes", type=int, default=1, metavar="B", help="episodes run in parallel (default: 1)")
+    p.add_argument("--episodes", type=int, default=1, metavar="B",
+                   help=ranged_help("episodes run in parallel; agents x episodes <= 2^20", *RANGES["episodes"], 1))
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(run=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from env.errors import InputError
-
-    if args.episodes < 1:
-        raise InputError(f"--episodes must be a positive integer, got {args.episodes}")
+def check_args(args: argparse.Namespace) -> None:
+    """Every count against its range (:data:`separ_jax.commands.env_args.RANGES`), before any
+    map, checkpoint or jax work."""
     check_env_args(args)
+    check_count("--episodes", args.episodes, *RANGES["episodes"])
+    check_agent_slots(args.agents, args.episodes, "--episodes")
+
+
+def run(args: argparse.Namespace) -> int:
+    check_args(args)
     if args.checkpoint:
         return _run_checkpoint(args)
     policy = args.policy or "expert"
@@ -104,21 +111,26 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
 
     from env.environment import Environment
     from env.map_specs import load_map
-    from experts.rollout import baseline_rollout
+    from env.rollout import make_evaluation
+    from experts.policies import baseline_policy
 
     agents, steps, task, collision = config.num_agents, config.max_steps, config.task, config.collision
     grid_map = load_map(map_spec)
     env = Environment(grid_map, config)
-    run = baseline_rollout(env, steps, policy="pibt" if policy == "expert" else policy)
+    # The chunked evaluation (env.rollout.make_evaluation): memory independent of --steps, and
+    # the same instances and results as one scan over the episode (baseline_rollout's).
+    actor = baseline_policy("pibt" if policy == "expert" else policy, env.num_agents)
+    evaluation = make_evaluation(env, actor, steps)
+    run = lambda params, keys: evaluation(None, params, None, keys)[:2]  # (metrics, done_step)
     keys = jax.random.split(jax.random.key(seed), episodes)
     t0 = time.perf_counter()
     jax.block_until_ready(run(env.params, keys))  # compile (and one warm run)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    out = jax.block_until_ready(run(env.params, keys))
+    metrics, done_step = jax.block_until_ready(run(env.params, keys))
     seconds = time.perf_counter() - t0
-    metrics = jax.device_get(jax.vmap(env.metrics, in_axes=(0, None))(out.final, env.params))
-    steps_done = np.asarray(out.done_step, np.float64)  # mapf may end early
+    metrics = jax.device_get(metrics)
+    steps_done = np.asarray(done_step, np.float64)  # mapf may end early
     report = {
         "policy": policy, "map": grid_map.name, "height": grid_map.height, "width": grid_map.width,
         "task": task, "agents": agents, "steps": steps, "episodes": episodes, "collision": collision, "seed": seed,
@@ -143,10 +155,11 @@ def _run_checkpoint(args: argparse.Namespace) -> int:
     from separ_jax.driver import load_policy
     from separ_jax.evaluate import compare_with_expert
 
-    check_env_args(args)
+    check_args(args)
     config, params = load_policy(args.checkpoint)
     report = compare_with_expert(config, params, grid_map=load_map(args.map), agents=args.agents, steps=args.steps,
-                                 episodes=args.episodes, seed=args.seed, task=args.task, collision=args.collision)
+                                 episodes=args.episodes, seed=args.seed, task=args.task, collision=args.collision,
+                                 max_goal_cells=args.max_goal_cells or None)  # 0: the checkpoint's own
     if args.json:
         print(json.dumps(report))
         return 0

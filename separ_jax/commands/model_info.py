@@ -10,7 +10,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from separ_jax.commands.env_args import LazyChoices
+from separ_jax.commands.env_args import RANGES, LazyChoices, check_count, ranged_help
+
+FOV_RANGE = (5, 255)  # odd; two 2x2 max-pools need >= 5
 
 
 def _preset_names():
@@ -26,10 +28,10 @@ def register(subparsers) -> None:
                               description=__doc__.split("\n\n")[0])
     preset = p.add_argument("--preset", default="paper", help="model preset: %(presets)s (default: %(default)s)")
     preset.presets = LazyChoices(_preset_names)  # read when the help is formatted (the model imports jax)
-    p.add_argument("--fov", type=int, default=None,
-                   help="field of view m (odd, >= 5; default: the preset's)")
-    p.add_argument("--agents", type=int, default=64,
-                   help="agents N used for the attention FLOPs (default: %(default)s)")
+    p.add_argument("--fov", type=int, default=None, metavar="M",
+                   help=ranged_help("field of view m, odd", *FOV_RANGE, "the preset's"))
+    p.add_argument("--agents", type=int, default=64, metavar="N",
+                   help=ranged_help("agents N used for the attention FLOPs", *RANGES["agents"], 64))
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
@@ -43,8 +45,11 @@ def model_info(preset: str, fov: int | None, agents: int) -> dict:
     from env.errors import InputError
     from separ_jax.model import SeparModel, flops_per_agent_step, make_config, param_counts
 
-    if agents < 1:
-        raise InputError(f"--agents: must be a positive integer, got {agents}")
+    check_count("--agents", agents, *RANGES["agents"])
+    if fov is not None and not fov % 2:
+        raise InputError(f"--fov: must be an odd integer in {FOV_RANGE[0]}..{FOV_RANGE[1]}, got {fov}")
+    if fov is not None:
+        check_count("--fov", fov, *FOV_RANGE, what="an odd integer")
     cfg = make_config(preset) if fov is None else make_config(preset, fov=fov)
     model = SeparModel(cfg)
     shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0))

@@ -11,24 +11,38 @@ from __future__ import annotations
 import argparse
 import os
 
-from separ_jax.commands.env_args import add_env_arguments, check_env_args, env_config_from_args
+from separ_jax.commands.env_args import (RENDER_STEPS_MAX, add_env_arguments, check_count, check_env_args,
+                                        env_config_from_args, ranged_help)
 
 POLICIES = ("random", "expert")
 FORMATS = (".gif", ".png")
+# Ranges (inclusive) of render's own counts; --agents/--steps/--seed are env_args.RANGES's
+# (--steps at most RENDER_STEPS_MAX: every state and every frame is held in memory).
+FOV_RANGE = (3, 255)
+CELL_RANGE = (1, 64)
+TRAIL_RANGE = (0, RENDER_STEPS_MAX)
+MAX_FPS = 100.0  # GIF delays are in 1/100 s: faster cannot be shown
+MAX_IMAGE_SIDE = 4096  # px: one RGB frame of 4096 x 4096 is 48 MiB
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("render", help="roll out a policy and write a GIF or PNG of it",
                               description=__doc__.split("\n\n")[0])
-    add_env_arguments(p, map_default="warehouse_small", agents_default=8, steps_default=32, steps_help="steps to roll out",
-                      seed_help="PRNG seed of starts, goals, orders and the random actions")
+    add_env_arguments(p, map_default="warehouse_small", agents_default=8, steps_default=32,
+                      steps_help="steps to roll out (every state and GIF frame is kept in memory)",
+                      seed_help="PRNG seed of starts, goals, orders and the random actions", steps_max=RENDER_STEPS_MAX)
     p.add_argument("--policy", choices=POLICIES, default="random",
                    help="random actions, or the PIBT expert (experts/pibt.py) (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="FILE", help="output image: FILE.gif (animation) or FILE.png (final state)")
-    p.add_argument("--fov", type=int, default=None, metavar="M", help="outline agent 0's M x M field of view (odd, >= 3)")
-    p.add_argument("--cell", type=int, default=None, metavar="PX", help="pixels per cell (default: about 800 px on the long side)")
-    p.add_argument("--trail", type=int, default=8, metavar="STEPS", help="GIF: trail length in steps (default: %(default)s)")
-    p.add_argument("--fps", type=float, default=8.0, help="GIF: frames per second (default: %(default)s)")
+    p.add_argument("--fov", type=int, default=None, metavar="M",
+                   help=ranged_help("outline agent 0's M x M field of view; odd", *FOV_RANGE))
+    p.add_argument("--cell", type=int, default=None, metavar="PX",
+                   help=ranged_help(f"pixels per cell; the image's long side is at most {MAX_IMAGE_SIDE} px", *CELL_RANGE,
+                                    "about 800 px on the long side"))
+    p.add_argument("--trail", type=int, default=8, metavar="STEPS",
+                   help=ranged_help("GIF: trail length in steps", *TRAIL_RANGE, 8))
+    p.add_argument("--fps", type=float, default=8.0,
+                   help=f"GIF: frames per second (0 < FPS <= {MAX_FPS:g}; default: %(default)s)")
     p.set_defaults(run=run)
 
 
@@ -45,17 +59,17 @@ def _check_args(args: argparse.Namespace) -> str:
     if not os.path.isdir(folder):
         raise InputError(f"--out {args.out}: the folder {folder} does not exist")
     check_env_args(args)
-    if args.trail < 0:
-        raise InputError(f"--trail: must be >= 0, got {args.trail}")
-    if args.fps <= 0:
-        raise InputError(f"--fps: must be positive, got {args.fps}")
-    if args.cell is not None and args.cell < 1:
-        raise InputError(f"--cell: must be a positive number of pixels, got {args.cell}")
+    check_count("--trail", args.trail, *TRAIL_RANGE)
+    if not 0 < args.fps <= MAX_FPS:  # also rejects nan
+        raise InputError(f"--fps: must be a number with 0 < FPS <= {MAX_FPS:g}, got {args.fps}")
+    if args.cell is not None:
+        check_count("--cell", args.cell, *CELL_RANGE, what="a number of pixels")
     if args.fov is not None:
         try:
             check_fov(args.fov)
         except InputError as e:
             raise InputError(f"--{e}") from None
+        check_count("--fov", args.fov, *FOV_RANGE, what="an odd integer")
     from env.render import _pil  # fail before the rollout when pillow is missing
 
     _pil()
@@ -98,11 +112,17 @@ def run(args: argparse.Namespace) -> int:
 
     import jax
 
+    from env.errors import InputError
+
     from env import render
     from env.environment import Environment
     from env.map_specs import load_map
 
     grid_map = load_map(args.map)
+    if args.cell is not None and args.cell * max(grid_map.height, grid_map.width) > MAX_IMAGE_SIDE:
+        side = args.cell * max(grid_map.height, grid_map.width)
+        raise InputError(f"--cell {args.cell}: the {grid_map.height} x {grid_map.width} map would be {side} px "
+                         f"on its long side, at most {MAX_IMAGE_SIDE}")
     config = env_config_from_args(args)
     env = Environment(grid_map, config, distances=args.policy == "expert")
     states = rollout_states(env, args.policy, args.steps, jax.random.key(args.seed))

@@ -8,7 +8,16 @@ then ``--set key=value`` overrides with dotted keys (``--set ppo.lr=3e-4 --set e
 ``separ train --print-config`` shows every key (every :class:`env.types.EnvConfig` field is an
 ``env.`` key; the old names ``env.agents`` and ``env.episode_steps`` are still accepted).
 ``--resume`` continues the run in ``--out`` from its last checkpoint with the run's own config
-(``--set iterations=N`` may extend it).
+(``--set iterations=N`` may extend it, never shorten it); a run killed before its first
+checkpoint restarts from iteration 0 with its metrics emptied.
+
+Files (see :mod:`separ_jax.driver`): ``--out`` must be missing, empty, or a separ run directory
+(marked by its ``.separ-run`` file); any other non-empty directory, a file, or a place that
+cannot be written is refused before anything is written. A fresh run into an existing run
+directory is refused (pass ``--resume`` to continue it or ``--force`` to start it over).
+``--force`` starts a separ run directory over: it deletes only the run's own files
+(config.toml, metrics.jsonl, checkpoint.msgpack, eval.json), never another file, and is refused
+on a directory that is not a separ run.
 """
 
 from __future__ import annotations
@@ -39,6 +48,9 @@ def register(subparsers) -> None:
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], help="override one config key (repeatable)")
     p.add_argument("--out", metavar="DIR", help="run directory (default: runs/<preset>-<time>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--force", action="store_true",
+                   help="start the separ run in --out over: deletes only its own files (config.toml, metrics.jsonl, "
+                        "checkpoint.msgpack, eval.json); refused on a directory that is not a separ run")
     p.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
     p.set_defaults(run=run)
 
@@ -47,12 +59,24 @@ def run(args: argparse.Namespace) -> int:
     from env.errors import InputError
     from separ_jax.config import apply_overrides, from_dict, load_toml, parse_set, resolve_config, to_toml
 
+    if args.resume and args.force:
+        raise InputError("--resume and --force exclude each other (--resume continues the run, --force starts it over)")
+    if args.force and not args.out:
+        raise InputError("--force needs --out DIR (the run to start over)")
     if args.resume:
         if not args.out:
             raise InputError("--resume needs --out DIR (the run to continue)")
+        if not args.print_config:
+            # The directory first: a user's directory that merely holds a config.toml is not read
+            # as a run's. (--print-config only reads, and shows what a resume would use.)
+            from separ_jax.driver import inspect_run_dir
+
+            if not inspect_run_dir(args.out).is_run:
+                raise InputError(f"{args.out}: --resume but this is not a run directory (no .separ-run marker, no checkpoint)")
         path = os.path.join(args.out, "config.toml")
-        if not os.path.exists(path):
-            raise InputError(f"{args.out}: no config.toml: not a run directory")
+        if not os.path.isfile(path):
+            raise InputError(f"{args.out}: no config.toml: not a run directory (or it was killed before writing one: "
+                             f"start it over with --force)")
         config = from_dict(load_toml(path))
         if args.set:
             config = apply_overrides(config, parse_set(args.set))
@@ -65,10 +89,14 @@ def run(args: argparse.Namespace) -> int:
 
     from separ_jax.driver import NonFiniteLoss, run_training
 
-    print(f"separ train: {config.iterations} iterations of {config.num_envs} envs x {config.rollout_steps} steps, "
-          f"{config.env.num_agents} agents on {config.env.map} ({config.env.task}), model {config.model} -> {out}", file=sys.stderr)
+    def banner():  # printed once every check has passed: a refusal stays one line on stderr
+        print(f"separ train: {config.iterations} iterations of {config.num_envs} envs x {config.rollout_steps} steps, "
+              f"{config.env.num_agents} agents on {config.env.map} ({config.env.task}), model {config.model} -> {out}",
+              file=sys.stderr)
+
     try:
-        result = run_training(config, out, resume=args.resume, log=lambda m: print(m, file=sys.stderr))
+        result = run_training(config, out, resume=args.resume, force=args.force, log=lambda m: print(m, file=sys.stderr),
+                              on_start=banner)
     except NonFiniteLoss as e:
         print(f"separ: error: {e}", file=sys.stderr)
         return 1
