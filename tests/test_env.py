@@ -248,7 +248,7 @@ def test_bad_config_values(field, value):
         ("0,4,0,x\n", "o.csv: line 1: fields must be integers"),
         ("0,4,0,0\n0,9,0,0\n", r"o.csv: line 2: pickup \(0, 9\) is outside"),
         ("a,b,c,d\n0,2,0,0\n", r"o.csv: line 2: pickup \(0, 2\) is an obstacle"),
-        ("0,1,0,0,-1\n", "o.csv: line 1: release step must be >= 0"),
+        ("0,1,0,0,-1\n", "o.csv: line 1: release step must be in 0.."),
         ("pickup_row,pickup_col,drop_row,drop_col\n", "o.csv: no orders"),
     ],
 )

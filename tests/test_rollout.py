@@ -166,27 +166,28 @@ def _one_scan_evaluation(env, policy, steps, emit=None):
     return run
 
 
-@pytest.mark.parametrize("task", ["mapd", "mapf"])
-def test_a_chunked_evaluation_equals_the_one_scan_evaluation(task):
+@pytest.mark.parametrize("task, policy", [("mapd", RandomPolicy(N)), ("mapf", PIBTPolicy(N))])
+def test_a_chunked_evaluation_equals_the_one_scan_evaluation(task, policy):
     # chunk 4 does not divide 23 steps: five chunks of 4 and a remainder of 3. mapf episodes
     # end early (done_step < T), which must be found in whichever chunk it falls.
     steps = 23
     env = Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=N, max_steps=steps, task=task))
     keys = jax.random.split(jax.random.PRNGKey(9), 3)
     emit = lambda s: s.state.positions
-    for policy in (PIBTPolicy(N), RandomPolicy(N)):
-        want_metrics, want_done, want_positions = _one_scan_evaluation(env, policy, steps, emit)(env.params, keys)
-        run = make_evaluation(env, policy, emit=emit, chunk=4)
-        assert sorted(run.programs) == [3, 4]
-        metrics, done_step, positions = run(None, env.params, None, keys)
-        assert trees_equal(metrics, want_metrics)
-        np.testing.assert_array_equal(done_step, want_done)
-        np.testing.assert_array_equal(positions, want_positions)
-        _, plain_done, nothing = make_evaluation(env, policy, chunk=4)(None, env.params, None, keys)
-        assert nothing is None
-        np.testing.assert_array_equal(plain_done, want_done)
-        if task == "mapf" and isinstance(policy, PIBTPolicy):
-            assert np.any(np.asarray(want_done) < steps)  # the early end was exercised
+    # One policy per task keeps the compiles few: random actions stress the env's paths in
+    # mapd, PIBT ends mapf episodes early.
+    want_metrics, want_done, want_positions = _one_scan_evaluation(env, policy, steps, emit)(env.params, keys)
+    run = make_evaluation(env, policy, emit=emit, chunk=4)
+    assert sorted(run.programs) == [3, 4]
+    metrics, done_step, positions = run(None, env.params, None, keys)
+    assert trees_equal(metrics, want_metrics)
+    np.testing.assert_array_equal(done_step, want_done)
+    np.testing.assert_array_equal(positions, want_positions)
+    _, plain_done, nothing = make_evaluation(env, policy, chunk=4)(None, env.params, None, keys)
+    assert nothing is None
+    np.testing.assert_array_equal(plain_done, want_done)
+    if task == "mapf":
+        assert np.any(np.asarray(want_done) < steps)  # the early end was exercised
 
 
 def test_evaluation_memory_does_not_grow_with_the_episode_length(env):

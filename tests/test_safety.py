@@ -149,20 +149,9 @@ def test_out_that_is_a_file_or_under_a_file(capsys, tmp_path):
     assert_refused(capsys, tmp_path, ["train", "--resume", "--out", str(tmp_path / "afile")], "afile")
 
 
-@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root may write into a read-only directory")
-def test_out_that_is_not_writable(capsys, tmp_path):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
-    try:
-        assert_refused(capsys, tmp_path, [*SMOKE_CLI, "--out", str(ro)], "not writable")
-        assert_refused(capsys, tmp_path, [*SMOKE_CLI, "--out", str(ro / "run")], "not writable")
-    finally:
-        ro.chmod(0o755)
-
-
 def test_out_that_is_not_writable_as_any_user(capsys, tmp_path, monkeypatch):
-    # os.access is what the check asks; patched, the test holds when run as root too.
+    # os.access is what the check asks; patched, the test holds when run as root too (CI runs as
+    # root, which may write into a read-only folder, so a chmod-based test could not fail there).
     locked = {str(tmp_path / "ro")}
     real_access = os.access
     monkeypatch.setattr(os, "access", lambda p, mode, **kw: str(p) not in locked and real_access(p, mode, **kw))

@@ -85,24 +85,24 @@ def test_each_chunk_compiles_once(trainer, monkeypatch):
     assert len(traces) <= 1 and trainer._chunk._cache_size() <= before + 1
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, trainer, monkeypatch):
     out = str(tmp_path / "nan")
-    poisoned_trainer = Trainer(smoke())  # its own: the shared one's compiled chunk must stay clean
-    train(smoke(), out, poisoned_trainer, stop_after=1)
+    train(smoke(), out, trainer, stop_after=1)
     ckpt = os.path.join(out, checkpoint.FILENAME)
     before = open(ckpt, "rb").read()
-    original = poisoned_trainer.iteration
+    original = trainer.iteration
 
     def poisoned(runner, *args):
         runner, metrics = original(runner, *args)
         metrics["nonfinite"] = metrics["nonfinite"] | (runner.iteration >= 2)
         return runner, metrics
 
-    monkeypatch.setattr(poisoned_trainer, "iteration", poisoned)
-    # A fresh function object: jit would otherwise reuse the compiled, unpoisoned chunk.
-    monkeypatch.setattr(poisoned_trainer, "_chunk", jax.jit(lambda *a: poisoned_trainer._run_chunk(*a), static_argnums=3))
+    # On the shared trainer, undone after the test; a fresh function object, because jit would
+    # otherwise reuse the compiled, unpoisoned chunk.
+    monkeypatch.setattr(trainer, "iteration", poisoned)
+    monkeypatch.setattr(trainer, "_chunk", jax.jit(lambda *a: trainer._run_chunk(*a), static_argnums=3))
     with pytest.raises(NonFiniteLoss, match="iteration 2"):
-        train(smoke(), out, poisoned_trainer, resume=True)
+        train(smoke(), out, trainer, resume=True)
     assert open(ckpt, "rb").read() == before
     assert [r["iteration"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
 
