@@ -28,3 +28,17 @@ def shared_maps_dir() -> pathlib.Path:
 @pytest.fixture(scope="session")
 def shared_maps() -> pathlib.Path:
     return shared_maps_dir()
+
+
+@pytest.fixture(scope="session")
+def smoke_trainer():
+    """One :class:`separ_jax.train.Trainer` of the ``smoke`` preset (chunk 1) for the session.
+
+    Runs whose config differs from it only in what the driver alone reads (iterations, seed,
+    checkpoint and evaluation cadence) share its compiled chunk through
+    ``run_training(..., trainer=smoke_trainer)``: the compile (~25 s here) happens once.
+    """
+    from separ_jax.config import resolve_config
+    from separ_jax.train import Trainer
+
+    return Trainer(resolve_config("smoke", None, ["chunk=1"]))

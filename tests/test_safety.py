@@ -80,10 +80,8 @@ def write_marked_dir(path, config, metrics_rows=0):
 
 
 @pytest.fixture(scope="module")
-def trainer():
-    from separ_jax.train import Trainer
-
-    return Trainer(base_config())
+def trainer(smoke_trainer):
+    return smoke_trainer  # the session's smoke trainer: base_config() compiles the same chunk
 
 
 @pytest.fixture(scope="module")

@@ -29,9 +29,10 @@ def quiet(_msg):
 
 
 @pytest.fixture(scope="module")
-def trainer():
-    """One smoke trainer for the module: its chunk compiles once for every run that shares it."""
-    return Trainer(smoke())
+def trainer(smoke_trainer):
+    """The session's smoke trainer (tests/conftest.py): its chunk compiles once for every run
+    that shares it."""
+    return smoke_trainer
 
 
 def train(config, out, trainer, **kw):
