@@ -36,19 +36,19 @@ def separ_policy(config: TrainConfig, env: Environment, mode: str) -> SeparPolic
     return SeparPolicy(model, env.num_agents, config.env.fov, order=config.loss.order, mode=mode)
 
 
-def policy_rollout(config: TrainConfig, env: Environment, greedy: bool, episodes: int | None = None):
+def policy_rollout(config: TrainConfig, env: Environment, greedy: bool):
     """``run(params, env_params, tables, keys [B]) -> metrics`` of the trained policy: one
     episode per key, metrics ``[B]`` per name (see :meth:`Environment.metrics`).
 
     ``run`` is :func:`env.rollout.make_evaluation`'s host loop over jitted chunks (memory does
     not grow with the episode length), so call it directly; do not wrap it in ``jax.jit``. Its
-    programs are compiled on the first call and reused by later ones. ``episodes`` is unused
-    (the batch is ``keys``'s length); kept for callers that pass it."""
+    programs are compiled on the first call and reused by later ones; the batch is ``keys``'s
+    length."""
     evaluation = make_evaluation(env, separ_policy(config, env, "greedy" if greedy else "sample"))
     return lambda params, env_params, tables, keys: evaluation(params, env_params, tables, keys)[0]
 
 
-def expert_rollout(env: Environment, episodes: int | None = None):
+def expert_rollout(env: Environment):
     """``run(env_params, keys [B]) -> metrics`` of PIBT, one episode per key (a chunked host
     loop like :func:`policy_rollout`'s: call it directly, not under ``jax.jit``)."""
     evaluation = make_evaluation(env, PIBTPolicy(env.num_agents))

@@ -1,4 +1,4 @@
-"""Helpers shared by the CLI tests: run ``separ`` in-process and check one-line errors."""
+"""Helpers shared by the tests: run ``separ`` in-process and check one-line errors."""
 
 from __future__ import annotations
 
@@ -20,3 +20,13 @@ def assert_one_line_error(status, err, *fragments):
     assert lines[0].startswith("separ: error: ") and "Traceback" not in err
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
+
+
+def assert_one_line_input_error(excinfo, *fragments: str) -> str:
+    """The message of a raised :class:`env.errors.InputError` (``pytest.raises`` info): one line
+    containing every fragment. Returns it."""
+    msg = str(excinfo.value)
+    assert "\n" not in msg
+    for fragment in fragments:
+        assert fragment in msg, f"{fragment!r} not in {msg!r}"
+    return msg

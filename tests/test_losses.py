@@ -24,6 +24,7 @@ from separ_jax.losses import (
     ppo_loss,
     value_loss,
 )
+from model_helpers import random_params
 from separ_jax.model import SeparModel, make_config
 
 
@@ -338,20 +339,9 @@ MODEL = SeparModel(make_config("tiny", fov=FOV))
 
 
 def o1_params(seed):
-    """MODEL's parameters redrawn at O(1) scale in numpy (MAT's 0.01 gains would make the
-    logits nearly uniform and this comparison weak); as in tests/test_model_decoding.py."""
-    rng = np.random.default_rng(seed)
-    leaves, tree = jax.tree_util.tree_flatten_with_path(jax.eval_shape(MODEL.init, jax.random.PRNGKey(0)))
-    new = []
-    for path, leaf in leaves:
-        noise = rng.standard_normal(leaf.shape).astype(np.float32)
-        if leaf.ndim >= 2:
-            new.append(noise * np.float32(1.5 / np.sqrt(np.prod(leaf.shape[:-1]))))
-        elif jax.tree_util.keystr(path).endswith("['scale']"):
-            new.append(1.0 + 0.3 * noise)
-        else:
-            new.append(0.3 * noise)
-    return jax.tree_util.tree_unflatten(tree, [jnp.asarray(x) for x in new])
+    """MODEL's parameters redrawn at O(1) scale (the logits must not be nearly uniform for this
+    comparison to mean anything): :func:`model_helpers.random_params`."""
+    return random_params(jax.eval_shape(MODEL.init, jax.random.PRNGKey(0)), np.random.default_rng(seed))
 
 
 def teacher_forced_case(seed, t_len=3, b_len=2, n_len=4):
@@ -362,28 +352,26 @@ def teacher_forced_case(seed, t_len=3, b_len=2, n_len=4):
     return o1_params(seed), rep, order, actions
 
 
-@jax.jit
-def _bc_old(params, rep, order, actions):
-    """As the old trainer: -mean of the teacher-forced log-probs, reshaped [T, B, N]."""
-    t, b, n = actions.shape
-    mask = jnp.ones((t * b, n), bool)
+def _teacher_forced_bc(loss_of):
+    """A jitted ``(params, rep, order, actions [T, B, N]) -> (loss, grads)`` of one teacher-forced
+    decoder pass, with ``loss_of(dec, actions)`` turning its output into the BC loss."""
 
-    def f(params):
-        dec = MODEL.decode_teacher_forced(params, rep, mask, order, actions.reshape(t * b, n))
-        return -jnp.mean(dec.log_probs.reshape(t, b, n))
-    return jax.value_and_grad(f)(params)
+    @jax.jit
+    def value_and_grad(params, rep, order, actions):
+        t, b, n = actions.shape
+        mask = jnp.ones((t * b, n), bool)
+
+        def f(params):
+            return loss_of(MODEL.decode_teacher_forced(params, rep, mask, order, actions.reshape(t * b, n)), actions)
+        return jax.value_and_grad(f)(params)
+
+    return value_and_grad
 
 
-@jax.jit
-def _bc_new(params, rep, order, actions):
-    """From the decoder's logits [T, B, N, A] and the labels [T, B, N]."""
-    t, b, n = actions.shape
-    mask = jnp.ones((t * b, n), bool)
-
-    def f(params):
-        dec = MODEL.decode_teacher_forced(params, rep, mask, order, actions.reshape(t * b, n))
-        return bc_loss(dec.logits.reshape(t, b, n, -1), actions)
-    return jax.value_and_grad(f)(params)
+# As the old trainer: -mean of the teacher-forced log-probs, reshaped [T, B, N].
+_bc_old = _teacher_forced_bc(lambda dec, actions: -jnp.mean(dec.log_probs.reshape(actions.shape)))
+# From the decoder's logits [T, B, N, A] and the labels [T, B, N].
+_bc_new = _teacher_forced_bc(lambda dec, actions: bc_loss(dec.logits.reshape(*actions.shape, -1), actions))
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

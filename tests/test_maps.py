@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cli_helpers import assert_one_line_input_error
 from env.errors import InputError
 from env.map_specs import load_map
 from env.maps import (
@@ -37,14 +38,6 @@ def write_movingai(path, grid: np.ndarray, blocked: str = "@", free: str = ".") 
     h, w = grid.shape
     rows = ["".join(blocked if b else free for b in row) for row in grid]
     path.write_text(f"type octile\nheight {h}\nwidth {w}\nmap\n" + "\n".join(rows) + "\n")
-
-
-def assert_one_line_input_error(excinfo, *names: str) -> str:
-    msg = str(excinfo.value)
-    assert "\n" not in msg
-    for name in names:
-        assert name in msg, f"{name!r} not in {msg!r}"
-    return msg
 
 
 # ----------------------------------------------------------------------------- round trips

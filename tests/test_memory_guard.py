@@ -18,21 +18,13 @@ from env.maps import GridMap, from_array, parse_pogema_string
 from env.types import EnvConfig
 from experts.rollout import baseline_rollout
 
-from cli_helpers import assert_one_line_error, run_cli
+from cli_helpers import assert_one_line_error, assert_one_line_input_error, run_cli
 
 
 @pytest.fixture(autouse=True)
 def _no_budget_from_the_shell(monkeypatch):
     """A budget set in the caller's shell must not change what these tests build."""
     monkeypatch.delenv(MEMORY_BUDGET_VAR, raising=False)
-
-
-def one_line(excinfo, *fragments: str) -> str:
-    msg = str(excinfo.value)
-    assert "\n" not in msg
-    for fragment in fragments:
-        assert fragment in msg, f"{fragment!r} not in {msg!r}"
-    return msg
 
 
 def room(n: int, name: str = "room") -> GridMap:
@@ -52,7 +44,7 @@ def test_tables_over_the_budget_fail_fast_with_the_bytes():
         Environment(grid, cfg, memory_budget="16M")
     seconds = time.perf_counter() - t0
     assert seconds < 1.0, seconds
-    one_line(e, "room64", f"{need:,} B", "4,096 goal cells x 64 x 64 x 4 B", "16.0 MiB", "max_goal_cells",
+    assert_one_line_input_error(e, "room64", f"{need:,} B", "4,096 goal cells x 64 x 64 x 4 B", "16.0 MiB", "max_goal_cells",
              MEMORY_BUDGET_VAR)
     # The same map fits a larger budget, and a bounded goal set fits the small one.
     assert Environment(grid, cfg, memory_budget=need).params.distances.shape == (4096, 64, 64)
@@ -66,12 +58,12 @@ def test_budget_from_the_environment_variable(monkeypatch):
     monkeypatch.setenv(MEMORY_BUDGET_VAR, "16M")
     with pytest.raises(InputError) as e:
         Environment(grid, cfg)
-    one_line(e, "16.0 MiB")
+    assert_one_line_input_error(e, "16.0 MiB")
     assert Environment(grid, cfg, memory_budget="1G").memory_budget == 1 << 30  # the argument wins
     monkeypatch.setenv(MEMORY_BUDGET_VAR, "lots")
     with pytest.raises(InputError) as e:
         Environment(grid, cfg)
-    one_line(e, MEMORY_BUDGET_VAR, "'lots'")
+    assert_one_line_input_error(e, MEMORY_BUDGET_VAR, "'lots'")
     monkeypatch.delenv(MEMORY_BUDGET_VAR)
     assert resolve_memory_budget() == DEFAULT_MEMORY_BUDGET == 4 << 30
 
@@ -87,7 +79,7 @@ def test_parse_bytes():
             parse_bytes(bad)
 
 
-def test_cli_eval_on_a_large_empty_npy_is_one_line(capsys, tmp_path):
+def test_cli_eval_on_a_large_empty_npy_is_assert_one_line_input_error(capsys, tmp_path):
     npy = tmp_path / "E.npy"
     np.save(npy, np.zeros((300, 300), bool))
     t0 = time.perf_counter()
@@ -107,7 +99,7 @@ def test_mapd_and_instances_are_guarded_too():
     cfg = EnvConfig(num_agents=2, max_steps=4, task="lmapf", max_goal_cells=8)
     with pytest.raises(InputError) as e:
         Environment(grid, cfg, instance=inst, memory_budget="1M")
-    msg = one_line(e, "998 goal cells x 32 x 32 x 4 B")
+    msg = assert_one_line_input_error(e, "998 goal cells x 32 x 32 x 4 B")
     assert "--max-goal-cells" not in msg
     assert Environment(grid, cfg, instance=inst).params.goal_cells.shape[0] == 998  # max_goal_cells ignored
 
@@ -176,10 +168,10 @@ def test_max_goal_cells_validation():
     for bad in (-1, 1.5, "8", True):
         with pytest.raises(InputError) as e:
             EnvConfig(task="lmapf", max_goal_cells=bad)
-        one_line(e, "max_goal_cells")
+        assert_one_line_input_error(e, "max_goal_cells")
     with pytest.raises(InputError) as e:
         Environment(room(8), EnvConfig(num_agents=6, max_steps=4, task="mapf", max_goal_cells=5))
-    one_line(e, "max_goal_cells", "6 agents", "mapf")
+    assert_one_line_input_error(e, "max_goal_cells", "6 agents", "mapf")
     env = Environment(room(8), EnvConfig(num_agents=6, max_steps=4, task="mapf", max_goal_cells=6))
     goals = np.asarray(env.reset(jax.random.key(1)).goals)
     assert sorted(goals.tolist()) == list(range(6))  # six goal cells, one distinct goal each
@@ -230,7 +222,7 @@ def test_den520d_builds_with_max_goal_cells(shared_maps):
     with pytest.raises(InputError) as e:  # every free cell: 7.4 GB of table, refused by the 4 GiB default
         Environment(grid, cfg)
     assert time.perf_counter() - t0 < 1.0
-    one_line(e, "den520d.map", "28,178 goal cells x 257 x 256 x 4 B", "max_goal_cells")
+    assert_one_line_input_error(e, "den520d.map", "28,178 goal cells x 257 x 256 x 4 B", "max_goal_cells")
     t0 = time.perf_counter()
     env = Environment(grid, EnvConfig(num_agents=16, max_steps=16, task="lmapf", max_goal_cells=512))
     seconds = time.perf_counter() - t0

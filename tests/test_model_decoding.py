@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from model_helpers import random_params
 
 from separ_jax.model import (
     LSTMCarry,
@@ -63,26 +64,10 @@ def all_decoders(params, obs_rep, mask, order, key):
 PARAM_SHAPES = jax.eval_shape(MODEL.init, jax.random.PRNGKey(0))
 
 
-def random_params(rng: np.random.Generator) -> dict:
-    """Params of MODEL's structure, every leaf drawn at O(1) scale: kernels ~ N(0, 1.5²/fan_in),
-    LayerNorm scales ~ 1 + N(0, 0.3²), biases ~ N(0, 0.3²). Drawn in numpy: no compile time."""
-    leaves, tree = jax.tree_util.tree_flatten_with_path(PARAM_SHAPES)
-    new = []
-    for path, leaf in leaves:
-        noise = rng.standard_normal(leaf.shape).astype(np.float32)
-        if leaf.ndim >= 2:
-            new.append(noise * np.float32(1.5 / np.sqrt(np.prod(leaf.shape[:-1]))))
-        elif jax.tree_util.keystr(path).endswith("['scale']"):
-            new.append(1.0 + 0.3 * noise)
-        else:
-            new.append(0.3 * noise)
-    return jax.tree_util.tree_unflatten(tree, [jnp.asarray(x) for x in new])
-
-
 def random_inputs(seed: int, n: int = N, pad: bool = True):
     """(params, obs, carry, reset, agent_mask, order, key) for one example, drawn in numpy."""
     rng = np.random.default_rng(seed)
-    params = random_params(rng)
+    params = random_params(PARAM_SHAPES, rng)
     obs = (rng.random((B, n, 13, FOV, FOV)) < 0.3).astype(np.float32)
     lstm = MODEL.config.lstm_dim
     carry = LSTMCarry(h=jnp.asarray(rng.standard_normal((B, n, lstm)), jnp.float32),

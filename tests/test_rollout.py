@@ -104,16 +104,21 @@ def test_batched_maps_equal_one_map_at_a_time():
     assert trees_equal(batched.final, single.final)
 
 
+class TracedPIBT(PIBTPolicy):
+    """PIBT that appends to ``traces`` each time its ``act`` is traced (a test-side compile count)."""
+
+    def __init__(self, num_agents: int, traces: list):
+        super().__init__(num_agents)
+        object.__setattr__(self, "traces", traces)
+
+    def act(self, *args, **kw):
+        self.traces.append(1)
+        return super().act(*args, **kw)
+
+
 def test_an_evaluation_compiles_once(env):
     traces = []
-    policy = PIBTPolicy(N)
-
-    class Counting(PIBTPolicy):
-        def act(self, *args, **kw):
-            traces.append(1)
-            return policy.act(*args, **kw)
-
-    run = make_evaluation(env, Counting(N))
+    run = make_evaluation(env, TracedPIBT(N, traces))
     for seed in range(3):
         metrics, done_step, _ = run(None, env.params, None, jax.random.split(jax.random.PRNGKey(seed), 2))
     assert len(traces) == 1
@@ -195,19 +200,13 @@ def test_evaluation_memory_does_not_grow_with_the_episode_length(env):
     # sizes do not depend on the episode length: memory is that of one chunk.
     traces = []
     policy = PIBTPolicy(N)
-
-    class Counting(PIBTPolicy):
-        def act(self, *args, **kw):
-            traces.append(1)
-            return policy.act(*args, **kw)
-
     chunk = 4
     keys = jax.random.split(jax.random.PRNGKey(1), 2)
     sizes = {}
     for steps in (10 * chunk + 3, 30 * chunk + 3):
         traces.clear()
         long = Environment(env.grid_map, EnvConfig(num_agents=N, max_steps=steps, task="lmapf"))
-        run = make_evaluation(long, Counting(N), chunk=chunk)
+        run = make_evaluation(long, TracedPIBT(N, traces), chunk=chunk)
         for seed in range(2):
             _, done_step, _ = run(None, long.params, None, jax.random.split(jax.random.PRNGKey(seed), 2))
         np.testing.assert_array_equal(done_step, [steps, steps])
