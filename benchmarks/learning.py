@@ -39,6 +39,36 @@ sys.path.insert(0, str(REPO))
 
 VARIANTS = {"mixed": "demo", "bc_only": "bc_only", "rl_only": "rl_only"}  # variant -> separ_jax.config preset
 COLOURS = {"mixed": (31, 119, 180), "bc_only": (44, 160, 44), "rl_only": (214, 39, 40)}
+PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+           (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+# Switches a variant name may add to its base with "+" (e.g. ``mixed+bind+shield+per_agent``,
+# ``rl_only+shield``): each is a set of config overrides applied after the base preset and
+# before ``--set``. ``plain`` spells out the paper's MAT (no binding, no shield, joint advantage).
+SWITCHES = {
+    "plain": ["model.bind=false", "model.shield=false", "loss.advantage=joint", "ppo.value_norm=false"],
+    "bind": ["model.bind=true"], "nobind": ["model.bind=false"],
+    "shield": ["model.shield=true"], "noshield": ["model.shield=false"],
+    "per_agent": ["loss.advantage=per_agent"], "joint": ["loss.advantage=joint"],
+    "value_norm": ["ppo.value_norm=true"], "no_value_norm": ["ppo.value_norm=false"],
+    "index": ["loss.order=index"], "priority": ["loss.order=priority"], "commit": ["loss.order=commit"],
+}
+
+
+def variant_config(name: str, overrides: list[str]):
+    """``(config, base preset, switch overrides)`` of a variant name ``base[+switch...]``."""
+    from env.errors import InputError
+    from separ_jax.config import resolve_config
+
+    base, *switches = name.split("+")
+    if base not in VARIANTS:
+        raise InputError(f"--variants: unknown base {base!r} in {name!r} (one of {', '.join(VARIANTS)})")
+    extra = []
+    for switch in switches:
+        if switch not in SWITCHES:
+            raise InputError(f"--variants: unknown switch {switch!r} in {name!r} (one of {', '.join(SWITCHES)})")
+        extra += SWITCHES[switch]
+    return resolve_config(VARIANTS[base], None, extra + list(overrides)), VARIANTS[base], extra
 
 
 def make_evaluator(config, episodes: int, seed: int):
@@ -71,10 +101,9 @@ def make_evaluator(config, episodes: int, seed: int):
 def train_variant(name: str, overrides: list[str], eval_every: int, episodes: int, log=print) -> dict:
     import jax
 
-    from separ_jax.config import resolve_config
     from separ_jax.train import Trainer
 
-    config = resolve_config(VARIANTS[name], None, overrides)
+    config, preset, switches = variant_config(name, overrides)
     trainer = Trainer(config)
     evaluate, expert_tp, instances = make_evaluator(config, episodes, seed=config.seed + 1)
     runner = trainer.init(jax.random.PRNGKey(config.seed))
@@ -82,10 +111,12 @@ def train_variant(name: str, overrides: list[str], eval_every: int, episodes: in
     def point(iteration: int, seconds: float, metrics: dict) -> dict:
         g = evaluate(runner.params)
         row = {"iteration": iteration, "train_seconds": round(seconds, 1), "greedy_throughput": g["throughput"],
-               "greedy_collisions": g["collisions"], "fraction_of_expert": g["throughput"] / expert_tp}
+               "greedy_collisions": g["collisions"], "greedy_blocked_per_agent_step": g["blocked_per_agent_step"],
+               "fraction_of_expert": g["throughput"] / expert_tp}
         row.update({k: metrics[k] for k in ("expert_agreement", "bc_loss", "reward", "throughput") if k in metrics})
         log(f"  {name:8s} it {iteration:4d}  {seconds:6.0f} s  greedy {g['throughput']:.3f} goals/step = "
-            f"{100 * row['fraction_of_expert']:5.1f}% of expert  agree {metrics.get('expert_agreement', float('nan')):.2f}")
+            f"{100 * row['fraction_of_expert']:5.1f}% of expert  blocked/agent-step {g['blocked_per_agent_step']:.3f}  "
+            f"agree {metrics.get('expert_agreement', float('nan')):.2f}", flush=True)
         return row
 
     curve = [point(0, 0.0, {})]
@@ -104,7 +135,7 @@ def train_variant(name: str, overrides: list[str], eval_every: int, episodes: in
             curve.append(point(done, seconds, last))
             next_eval = (done // eval_every + 1) * eval_every
     final = curve[-1]
-    return {"variant": name, "preset": VARIANTS[name], "overrides": overrides, "iterations": done,
+    return {"variant": name, "preset": preset, "switches": switches, "overrides": overrides, "iterations": done,
             "train_seconds": round(seconds, 1), "expert_throughput": expert_tp,
             "final_fraction_of_expert": final["fraction_of_expert"],
             "best_fraction_of_expert": max(p["fraction_of_expert"] for p in curve),
@@ -141,7 +172,7 @@ def plot(results: list[dict], path: str, goal: float = 0.6) -> None:
     d.text((8, 8), f"greedy MAPD throughput / PIBT expert's on the same instances: {inst['map']}, "
                    f"{inst['num_agents']} agents, {inst['episodes']} episodes x {inst['max_steps']} steps", fill="black")
     for k, r in enumerate(results):
-        colour = COLOURS.get(r["variant"], (0, 0, 0))
+        colour = COLOURS.get(r["variant"], PALETTE[k % len(PALETTE)])
         pts = [(px(p["train_seconds"]), py(p["fraction_of_expert"])) for p in r["curve"]]
         d.line(pts, fill=colour, width=2)
         for x, y in pts:
@@ -163,9 +194,10 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in names if v not in VARIANTS]
+    unknown = [v for v in names if v.split("+")[0] not in VARIANTS or any(s not in SWITCHES for s in v.split("+")[1:])]
     if unknown or not names:
-        print(f"learning: error: --variants: unknown {unknown} (choose from {', '.join(VARIANTS)})", file=sys.stderr)
+        print(f"learning: error: --variants: unknown {unknown} (a base {', '.join(VARIANTS)} with optional "
+              f"+switches {', '.join(SWITCHES)})", file=sys.stderr)
         return 2
     if args.eval_every < 1 or args.eval_episodes < 1:
         print("learning: error: --eval-every and --eval-episodes must be positive", file=sys.stderr)
@@ -186,13 +218,13 @@ def main(argv=None) -> int:
         return 0
     m = report["machine"]
     print(f"machine: {describe(m)}")
-    print("| variant | iterations | train s | expert goals/step | greedy goals/step | fraction of expert (final) | best |")
-    print("|---|---|---|---|---|---|---|")
+    print("| variant | iterations | train s | expert goals/step | greedy goals/step | fraction of expert (final) | best | blocked/agent-step |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in results:
         f = r["curve"][-1]
         print(f"| {r['variant']} | {r['iterations']} | {r['train_seconds']:.0f} | {r['expert_throughput']:.3f} | "
               f"{f['greedy_throughput']:.3f} | {100 * r['final_fraction_of_expert']:.0f}% | "
-              f"{100 * r['best_fraction_of_expert']:.0f}% |")
+              f"{100 * r['best_fraction_of_expert']:.0f}% | {f['greedy_blocked_per_agent_step']:.3f} |")
     if args.plot:
         print(f"plot: {args.plot}")
     return 0

@@ -230,7 +230,8 @@ class Environment:
         """Episode metrics of a state (jittable; scalars).
 
         ``throughput`` = goals reached per step (MAPD counts pickups and drop-offs, as the
-        paper), ``deliveries_per_step``, ``collisions`` (blocked moves), and for ``mapf``:
+        paper), ``deliveries_per_step``, ``collisions`` (blocked moves),
+        ``blocked_per_agent_step`` (blocked moves per agent per step), and for ``mapf``:
         ``success`` (all on goal), ``soc`` (sum over agents of the step each arrived on its
         goal and stayed, or the steps taken if it is not on it) and ``makespan``.
         """
@@ -243,6 +244,7 @@ class Environment:
             "throughput": jnp.sum(state.goals_reached) / steps,
             "deliveries_per_step": jnp.sum(state.deliveries) / steps,
             "collisions": jnp.sum(state.collisions),
+            "blocked_per_agent_step": jnp.sum(state.collisions) / (steps * state.positions.shape[0]),
         }
         if self.config.task == "mapf":
             cost = jnp.where(state.arrival_step > 0, state.arrival_step, state.time)

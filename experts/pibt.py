@@ -7,6 +7,7 @@ teacher (labels for any visited state, inside the training program) and a baseli
     expert = pibt.init(jax.random.key(0), env.num_agents)
     actions, expert = pibt.plan(env.params, state, expert)        # actions [N], env encoding
     state, reward, done, info = env.step(key, state, actions)
+    actions, commit_order, expert = pibt.plan_with_order(env.params, state, expert)  # + [N] agents
 
 The algorithm is Kei18/pypibt's ``funcPIBT`` with the recursion replaced by an explicit stack in
 one ``lax.while_loop`` (no Python loop over agents under jit). Every choice that pypibt leaves
@@ -30,22 +31,41 @@ agents of the same phase are ordered by their tie-break alone.
 
 Candidates of an agent (its 4 moves and staying; moves into obstacles or off the map dropped),
 tried in ascending order of the key
-  * agent with a goal: ``(distance of the cell to the goal, rotation rank)``; on a 4-neighbour
-    grid a move changes the BFS distance by exactly ±1 (the grid graph is bipartite), so the
-    distance part is one of three classes — closer, stay, farther — and staying never ties
-    with a move;
+  * agent with a goal: ``(distance of the cell to the goal, rank)``; on a 4-neighbour grid a
+    move changes the BFS distance by exactly ±1 (the grid graph is bipartite), so the distance
+    part is one of three classes — closer, stay, farther — and staying never ties with a move;
   * IDLE agent (goal -1): staying first — an idle agent stays unless it is pushed; when pushed
     (its own cell is then reserved by the pusher) its moves are ordered by
     ``(cell is some agent's current goal, cell is a goal-set cell — a pickup or drop-off in
     mapd —, cell is occupied now, rotation rank)``: it steps aside rather than onto the goal of
     the agent pushing it, prefers to keep task cells free, and prefers empty cells, which do not
     start a chain of further pushes.
-The rotation rank breaks ties among moves with a deterministic per-agent, per-step rotation of
-the move order LEFT, RIGHT, UP, DOWN: move ``a`` (1..4) gets rank ``(a - 1 - (i + t)) mod 4``
-for agent ``i`` at env time ``t``; staying gets rank 4. It stands in for pypibt's random
-shuffle (one fixed order would make every agent break ties the same way, which invites
-symmetric livelocks). Keys are small (< 64) and unique per agent, so the search never sorts:
-each try takes the acceptable candidate with the smallest key above the last one tried.
+The rank breaks ties among moves of one class. Two rules, chosen by the static ``tiebreak``
+argument of :func:`plan` (and of :func:`plan_with_order`, :func:`candidate_keys`,
+:func:`candidates`):
+
+* ``"path"`` (default): among the *closer* moves of an agent with a goal, the lowest action
+  index wins (rank ``a - 1`` for LEFT 1 < RIGHT 2 < UP 3 < DOWN 4) — the tie-break of the
+  observation's shortest-path channel (:func:`env.paths.shortest_path_action`), so an
+  unobstructed agent moves exactly as that channel predicts and a policy can learn PIBT's
+  labels from what it sees. Every other class (the stay and farther classes, an idle agent's
+  moves) keeps the rotation rank below: those moves are taken when an agent is pushed or
+  blocked, which is where symmetric livelocks arise.
+* ``"rotation"`` (the rule before issue 11): every class uses the rotation rank.
+
+The rotation rank is a deterministic per-agent, per-step rotation of the move order LEFT,
+RIGHT, UP, DOWN: move ``a`` (1..4) gets rank ``(a - 1 - (i + t)) mod 4`` for agent ``i`` at env
+time ``t``; staying gets rank 4. It stands in for pypibt's random shuffle (one fixed order would
+make every agent break ties the same way, which invites symmetric livelocks). Keys are small
+(< 64) and unique per agent, so the search never sorts: each try takes the acceptable candidate
+with the smallest key above the last one tried; the taken key names the action (the rank is
+``a - 1`` in the closer class under ``"path"``, the rotation rank everywhere else).
+
+Commit order. :func:`plan_with_order` also returns the order in which the agents' *final*
+assignments were written during the search (an agent's last write of its planned cell: a
+pushed agent that fails and re-reserves its own cell, and the caller that then takes another
+candidate, count at that last write). It is a permutation of the agents; a successful push puts
+the pusher before the pushed agent, a failed push puts the pushed agent before its caller.
 
 Reservations live on the ``[H*W]`` grid (per cell: the agent on it now and the agent that
 reserved it for the next step, packed in one int32 below 32767 agents). The
@@ -72,7 +92,10 @@ STAY_RANK = 4
 INVALID_KEY = 63
 """Candidate key of a move into an obstacle or off the map (above every valid key, <= 43)."""
 
-# Candidate key = class * 5 + rotation rank. Goal classes: 0 closer, 1 stay, 2 farther. Idle:
+TIEBREAKS = ("path", "rotation")
+"""Values of the static ``tiebreak`` argument (see the module docstring); the first is the default."""
+
+# Candidate key = class * 5 + rank (rank: the tie-break within the class, see the module doc). Goal classes: 0 closer, 1 stay, 2 farther. Idle:
 # staying is class 0 (key STAY_RANK); a move is class
 # 1 + 4 * (someone's goal) + 2 * (task cell) + (occupied).
 _CLASS_STRIDE = 5
@@ -140,29 +163,38 @@ def priority_order(params: EnvParams, state: EnvState, expert_state: PIBTState) 
     return agent_of_rank[ascending[::-1] & ((1 << bits) - 1)]
 
 
-def candidate_keys(params: EnvParams, state: EnvState) -> jax.Array:
+def candidate_keys(params: EnvParams, state: EnvState, tiebreak: str = "path") -> jax.Array:
     """Every agent's candidate keys, in action order (see the module docstring).
 
     Args:
       params: map constants with ``distances [G, H, W]``; state: env state of one environment.
+      tiebreak: ``"path"`` or ``"rotation"`` (static), the rank within a distance class.
     Returns:
       ``[N, 5]`` int32: entry ``[i, a]`` is the key of action ``a`` for agent ``i`` (PIBT tries
       an agent's valid candidates in ascending key order; keys are unique per agent), or
       :data:`INVALID_KEY` for a move into an obstacle or off the map.
     """
-    return _candidate_keys(params, state, _occupant(params, state))
+    return _candidate_keys(params, state, _occupant(params, state), _check_tiebreak(tiebreak))
 
 
-def candidates(params: EnvParams, state: EnvState) -> tuple[jax.Array, jax.Array]:
+def candidates(params: EnvParams, state: EnvState, tiebreak: str = "path") -> tuple[jax.Array, jax.Array]:
     """Every agent's candidate actions in the order PIBT tries them (for inspection and tests).
 
+    Args:
+      params, state: as :func:`candidate_keys`; tiebreak: ``"path"`` or ``"rotation"`` (static).
     Returns:
       ``(actions [N, 5] int32 env encoding, valid [N, 5] bool)``, in trial order; invalid
       candidates come last.
     """
-    keys = candidate_keys(params, state)
+    keys = candidate_keys(params, state, tiebreak)
     order = jnp.argsort(keys, axis=1, stable=True).astype(jnp.int32)
     return order, jnp.take_along_axis(keys, order, axis=1) != INVALID_KEY
+
+
+def _check_tiebreak(tiebreak: str) -> str:
+    if tiebreak not in TIEBREAKS:
+        raise ValueError(f"unknown PIBT tiebreak {tiebreak!r} (one of {', '.join(TIEBREAKS)})")
+    return tiebreak
 
 
 def _occupant(params: EnvParams, state: EnvState) -> jax.Array:
@@ -173,7 +205,7 @@ def _occupant(params: EnvParams, state: EnvState) -> jax.Array:
     return jnp.full((h * w,), NIL, jnp.int32).at[here].set(jnp.arange(n, dtype=jnp.int32))
 
 
-def _candidate_keys(params: EnvParams, state: EnvState, occupant: jax.Array) -> jax.Array:
+def _candidate_keys(params: EnvParams, state: EnvState, occupant: jax.Array, tiebreak: str) -> jax.Array:
     # Computed candidate-major ([5, N]): with the agent axis minor the elementwise work
     # vectorises; an [N, 5] layout (minor axis 5) made each elementwise op several times slower
     # on CPU. Transposed once at the end.
@@ -209,12 +241,18 @@ def _candidate_keys(params: EnvParams, state: EnvState, occupant: jax.Array) -> 
     # dist - dist(here) is -1, 0 (staying) or +1: the distance order is this class order.
     goal_class = jnp.clip(dist - dist[:1] + 1, 0, 2)
     idle_class = jnp.where(actions == NOOP, 0, 1 + 4 * someones_goal + 2 * task_cell + occupied)
-    key_class = jnp.where((state.goals >= 0)[None], goal_class, idle_class)
+    has_goal = (state.goals >= 0)[None]
+    key_class = jnp.where(has_goal, goal_class, idle_class)
+    if tiebreak == "path":
+        # The closer moves in action order, as env.paths.shortest_path_action breaks its ties
+        # (staying is never in the closer class, so rank STAY_RANK keeps meaning "stay").
+        rank = jnp.where(has_goal & (goal_class == 0), actions - 1, rank)
     keys = jnp.where(valid, key_class * _CLASS_STRIDE + rank, INVALID_KEY).astype(jnp.int32)
     return keys.T  # [N, 5]
 
 
-def plan(params: EnvParams, state: EnvState, expert_state: PIBTState) -> tuple[jax.Array, PIBTState]:
+def plan(params: EnvParams, state: EnvState, expert_state: PIBTState,
+         tiebreak: str = "path") -> tuple[jax.Array, PIBTState]:
     """One PIBT step: a conflict-free joint action for one environment.
 
     Pure and jittable. ``jax.vmap(plan)`` over ``(params or None, state, expert_state)`` plans a
@@ -225,39 +263,95 @@ def plan(params: EnvParams, state: EnvState, expert_state: PIBTState) -> tuple[j
       params: the env's :class:`EnvParams` (needs ``distances``).
       state: :class:`EnvState` of one environment (``positions [N, 2]``, ``goals [N]``, ...).
       expert_state: :class:`PIBTState` from :func:`init`.
+      tiebreak: ``"path"`` (default) or ``"rotation"`` (static; see the module docstring).
     Returns:
       ``(actions [N] int32 in the env encoding, expert_state)``; the expert state is returned
       unchanged (the tie-break is fixed for the episode) so callers can thread it uniformly.
     """
+    tiebreak = _check_tiebreak(tiebreak)
+    inputs, w = _search_inputs(params, state, expert_state, tiebreak)
+    last, _ = _search(*inputs, jnp.int32(w))
+    return _actions_of(last[0], state, tiebreak), expert_state
+
+
+def plan_with_order(params: EnvParams, state: EnvState, expert_state: PIBTState,
+                    tiebreak: str = "path") -> tuple[jax.Array, jax.Array, PIBTState]:
+    """:func:`plan` plus the order in which the agents' final assignments were committed.
+
+    Same search and actions as :func:`plan`; the order comes from the write stamps the search
+    keeps anyway (see :func:`_search_loop`), so it costs one ``[N]`` sort more than
+    :func:`plan`. Vmappable (and nestable) like :func:`plan`.
+
+    Args:
+      params, state, expert_state, tiebreak: as :func:`plan`.
+    Returns:
+      ``(actions [N] int32, commit_order [N] int32, expert_state)``: ``commit_order[k]`` is the
+      agent whose final assignment (its last write of its planned cell) was the k-th of the
+      search, a permutation of ``0..N-1`` (see "Commit order" in the module docstring).
+    """
+    tiebreak = _check_tiebreak(tiebreak)
+    inputs, w = _search_inputs(params, state, expert_state, tiebreak)
+    last, stamp = _search(*inputs, jnp.int32(w))
+    return _actions_of(last[0], state, tiebreak), _order_of_stamps(stamp[0]), expert_state
+
+
+def _order_of_stamps(stamp: jax.Array) -> jax.Array:
+    """``[N]`` int32 agents by increasing ``stamp [N]`` (unique: one write per search step)."""
+    n = stamp.shape[0]
+    if n <= _ORDER_PACK_LIMIT:
+        # One int32 per agent, stamp then agent id, sorted as a single array: several times
+        # faster on CPU than an argsort (which sorts value-index pairs). Fits: stamp <= 7N and
+        # N <= 2**14 give stamp << ceil(log2 N) <= 7 * 2**28 < 2**31.
+        bits = tiebreak_bits(n)
+        return jnp.sort((stamp << bits) | jnp.arange(n, dtype=jnp.int32)) & ((1 << bits) - 1)
+    return jnp.argsort(stamp).astype(jnp.int32)
+
+
+def _search_inputs(params: EnvParams, state: EnvState, expert_state: PIBTState, tiebreak: str):
+    """``((keys [1, N, 5], here [1, N], occupant [1, H*W], order [1, N]), W)`` for the search."""
     w = params.obstacles.shape[1]
     here = (state.positions[:, 0] * w + state.positions[:, 1]).astype(jnp.int32)  # [N]
     occupant = _occupant(params, state)
-    keys = _candidate_keys(params, state, occupant)
+    keys = _candidate_keys(params, state, occupant, tiebreak)
     order = priority_order(params, state, expert_state)
     # Materialise the search's inputs (see _search_loop: XLA would otherwise fuse their producers
     # into the loop body's gathers and recompute them at every step).
     keys, here, occupant, order = jax.lax.optimization_barrier((keys, here, occupant, order))
-    last = _search(keys[None], here[None], occupant[None], order[None], jnp.int32(w))[0]
+    return (keys[None], here[None], occupant[None], order[None]), w
+
+
+def _actions_of(last: jax.Array, state: EnvState, tiebreak: str) -> jax.Array:
+    """``[N]`` int32 actions named by the last taken keys ``last [N]`` (see the module doc)."""
     # An agent's move is its last taken candidate, unless it ran out of candidates and stays;
-    # the key's rotation rank names the action (inverting rank = (a - 1 - offset) mod 4).
+    # the key's rank names the action: invert the rotation rank = (a - 1 - offset) mod 4, or,
+    # in the closer class under "path", rank = a - 1.
     rank = last % _CLASS_STRIDE
     offset = (jnp.arange(last.shape[0], dtype=jnp.int32) + state.time) % 4
-    actions = jnp.where(rank == STAY_RANK, NOOP, (rank + offset) % 4 + 1)
-    return jnp.where(last == _FAILED, NOOP, actions).astype(jnp.int32), expert_state
+    moves = (rank + offset) % 4 + 1
+    if tiebreak == "path":  # key < _CLASS_STRIDE: class 0, the closer class for an agent with a goal
+        moves = jnp.where((last < _CLASS_STRIDE) & (state.goals >= 0), rank + 1, moves)
+    actions = jnp.where(rank == STAY_RANK, NOOP, moves)
+    return jnp.where(last == _FAILED, NOOP, actions).astype(jnp.int32)
 
 
-# Per-agent word of the search: (last << _CELL_BITS) | (next cell + 1), where ``last`` is the
-# key of the candidate taken last (_NONE before the first, _FAILED once the agent ran out of
-# candidates and stays) and ``next cell + 1`` is 0 while the agent is unplanned. Maps have at
-# most 2**22 cells (env.maps.MAX_CELLS), so the cell fits 23 bits and the word stays < 2**30.
-_CELL_BITS = 23
-_CELL_MASK = (1 << _CELL_BITS) - 1
+# Per-agent word of the search: (last << _STAMP_BITS) | stamp, where ``last`` is the key of the
+# candidate taken last (_NONE before the first, _FAILED once the agent ran out of candidates and
+# stays; 6 bits) and ``stamp`` is 1 + the search step of the agent's latest write (a take or a
+# failure), 0 while the agent is unplanned. The stamp is both the "planned" flag and the commit
+# order (plan_with_order sorts it). A search takes at most 6N + ceil(N/4) <= 7N steps (see
+# _search_loop) and N <= 2**22 (env.maps.MAX_CELLS cells), so the stamp fits 25 bits and the word
+# stays <= 63 * 2**25 + 2**25 - 1 = 2**31 - 1.
+_STAMP_BITS = 25
+_STAMP_MASK = (1 << _STAMP_BITS) - 1
 _NONE = 0
 _FAILED = INVALID_KEY
 _KEY_BIAS = 1  # ``last`` holds key + 1 so that _NONE = 0 sits below every key
 
 _PACK_LIMIT = 2**15 - 1
 """Below this many agents the occupant and reservation of a cell share one int32."""
+
+_ORDER_PACK_LIMIT = 2**14
+"""Up to this many agents the commit order sorts one packed int32 per agent (stamp, agent)."""
 
 _UNROLL = 1
 """Search steps per ``while_loop`` iteration (a step after the search ended is a no-op)."""
@@ -281,13 +375,28 @@ def _get(x: jax.Array, index: jax.Array) -> jax.Array:
 
 
 @jax.custom_batching.custom_vmap
-def _search(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: jax.Array, width: jax.Array) -> jax.Array:
-    """The PIBT search for B environments: ``[B, N]`` last-taken keys (see :func:`_search_loop`)."""
-    return _search_loop(keys, here, occupant, order, width)[0]
+def _search(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: jax.Array, width: jax.Array):
+    """The PIBT search for B environments: ``(last [B, N], stamp [B, N])`` (see :func:`_search_loop`)."""
+    last, stamp, _ = _search_loop(keys, here, occupant, order, width)
+    return last, stamp
+
+
+@_search.def_vmap
+def _search_vmap(axis_size, in_batched, keys, here, occupant, order, width):
+    # Fold the new batch axis into the existing one ([V, B, ...] -> [V * B, ...]) and run one
+    # search for all V * B environments; this nests, so vmap of vmap stays one loop. The map
+    # width must be the same for the whole batch (vmapped params share a shape).
+    args = [x if batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+            for x, batched in zip((keys, here, occupant, order), in_batched[:4])]
+    if in_batched[4]:
+        width = width[0]
+    b = args[0].shape[1]
+    last, stamp = _search(*(x.reshape(axis_size * b, *x.shape[2:]) for x in args), width)
+    return (last.reshape(axis_size, b, -1), stamp.reshape(axis_size, b, -1)), (True, True)
 
 
 def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: jax.Array, width,
-                unroll: int = _UNROLL) -> tuple[jax.Array, jax.Array]:
+                unroll: int = _UNROLL) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The PIBT search (``funcPIBT`` with an explicit stack) for B environments at once.
 
     Args:
@@ -299,7 +408,8 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
       unroll: search steps per loop iteration (static; a tuning knob).
     Returns:
       ``(last [B, N] int32 key of each agent's final candidate, or _FAILED if it stays after
-      running out of candidates; steps [] int32 search steps taken)``.
+      running out of candidates; stamp [B, N] int32 1 + the search step of each agent's final
+      write, unique within an environment; steps [] int32 search steps taken)``.
 
     funcPIBT(i) as a state machine over an explicit stack. In each step, in every environment
     at once: when no call is open, a call is opened for the first unplanned agent among the next
@@ -314,14 +424,21 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
     the failed agent's cell has been overwritten by the failed agent, exactly as in pypibt.
 
     Skipping changes nothing, so all skips up to the next take happen in the same step (all 5
-    candidates are checked at once): a step is one take or one failure. Every agent is called
-    at most once and takes at most 5 candidates, so the loop ends within 6N + N steps; typically
-    it takes N plus a few percent (one take per call, the pushes included).
+    candidates are checked at once): a step is one take or one failure, or (no call open and
+    the next ``_ROOT_WINDOW`` roots all planned) only advances the root. Every agent is called
+    at most once and takes at most 5 candidates, so the loop ends within 6N + ceil(N/4) steps;
+    typically it takes N plus a few percent (one take per call, the pushes included).
 
     The swap test "j is planned into i's cell" reads the reservation of i's cell: a reservation
     is never left stale (an agent only moves on from a reserved cell after the occupant it
     pushed there failed, and that occupant then re-reserved its own cell), so ``reserved[here_i]
     == j`` exactly when j's next cell is i's cell.
+
+    The commit order: every write of an agent's word (a take or a failure) stores the search
+    step in it (the word's low bits, which also mark the agent planned); its last write is its
+    final assignment, so sorting an environment's stamps gives the order of the final
+    assignments. Stamps are unique within an environment because a step writes for one agent
+    there.
 
     The B environments share one loop whose state is flat ``[B * X]`` arrays updated by scatters
     that drop the writes of finished environments. A plain ``jax.vmap`` of a ``while_loop``
@@ -367,17 +484,17 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         return jnp.any((c["root"] < n) | (c["depth"] > 0))
 
     def body(c):
-        for _ in range(unroll):
-            c = one_step(c)
+        for u in range(unroll):
+            c = one_step(c, c["steps"] + u)
         return dict(c, steps=c["steps"] + unroll)
 
-    def one_step(c):
+    def one_step(c, step):
         word, grid, stack, bottom, depth, root = (c[k] for k in ("word", "grid", "stack", "bottom", "depth", "root"))
         # Open a call for the first unplanned agent among the next roots, if no call is open.
         no_call = depth == 0
         ahead = root[:, None] + window[None]  # [B, R]
         a = _get(order, agent_base[:, None] + jnp.minimum(ahead, n - 1))  # [B, R]
-        unplanned = (ahead < n) & ((_get(word, agent_base[:, None] + a) & _CELL_MASK) == 0)
+        unplanned = (ahead < n) & ((_get(word, agent_base[:, None] + a) & _STAMP_MASK) == 0)
         # Selections are written as masked reductions rather than argmax + take_along_axis:
         # XLA fuses them into the surrounding loop fusions instead of emitting gathers (on CPU
         # each extra op in the loop body costs about as much as the work it does).
@@ -393,7 +510,7 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
 
         # The top agent's not-skipped candidate of smallest key above its last taken one.
         gi = agent_base + i
-        last = _get(word, gi) >> _CELL_BITS
+        last = _get(word, gi) >> _STAMP_BITS
         row = _get(rows, gi[:, None] * row_len + row_slots[None])  # [B, 6]
         key, hi = row[:, :NUM_ACTIONS], row[:, NUM_ACTIONS]
         v = jnp.clip(hi[:, None] + flat_delta[None], 0, hw - 1)  # [B, 5]; invalid ones unused
@@ -418,9 +535,9 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         else:
             grid = _set(grid, target, i)
         new_last = jnp.where(fails, _FAILED, k + _KEY_BIAS)
-        word = _set(word, jnp.where(active, gi, drop_n), (new_last << _CELL_BITS) | (cell + 1))
+        word = _set(word, jnp.where(active, gi, drop_n), (new_last << _STAMP_BITS) | (step + 1))
 
-        j_unplanned = (_get(word, agent_base + jnp.maximum(j, 0)) & _CELL_MASK) == 0
+        j_unplanned = (_get(word, agent_base + jnp.maximum(j, 0)) & _STAMP_MASK) == 0
         push = takes & (j != NIL) & (j != i) & j_unplanned
         succeeds = takes & ~push
         slot = agent_base + jnp.minimum(depth, n - 1)  # depth < n whenever push holds
@@ -438,19 +555,9 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         steps=jnp.int32(0),
     )
     carry = jax.lax.while_loop(cond, body, carry)
-    last = carry["word"].reshape(b, n) >> _CELL_BITS
-    return jnp.where(last == _FAILED, _FAILED, last - _KEY_BIAS), carry["steps"]
+    word = carry["word"].reshape(b, n)
+    last = word >> _STAMP_BITS
+    last = jnp.where(last == _FAILED, _FAILED, last - _KEY_BIAS)
+    return last, word & _STAMP_MASK, carry["steps"]
 
 
-@_search.def_vmap
-def _search_vmap(axis_size, in_batched, keys, here, occupant, order, width):
-    # Fold the new batch axis into the existing one ([V, B, ...] -> [V * B, ...]) and run one
-    # search for all V * B environments; this nests, so vmap of vmap stays one loop. The map
-    # width must be the same for the whole batch (vmapped params share a shape).
-    args = [x if batched else jnp.broadcast_to(x, (axis_size, *x.shape))
-            for x, batched in zip((keys, here, occupant, order), in_batched[:4])]
-    if in_batched[4]:
-        width = width[0]
-    b = args[0].shape[1]
-    last = _search(*(x.reshape(axis_size * b, *x.shape[2:]) for x in args), width)
-    return last.reshape(axis_size, b, -1), True

@@ -70,8 +70,32 @@ class EnvSettings(EnvConfig):
 
 
 @dataclasses.dataclass(frozen=True)
+class ModelSettings:
+    """The network: a size preset plus the decoder features beyond plain MAT (SPEC §5).
+
+    Attributes:
+      preset: size preset (``tiny``, ``small``, ``paper``; :mod:`separ_jax.model.config`).
+      bind: bound predecessor tokens (the decoder knows who its predecessors are and where they
+        go; :mod:`separ_jax.model.geometry`). False = the paper's plain MAT decoder.
+      shield: the decoding shield (no move into an obstacle, into a predecessor's claimed
+        cell, or swapping with a predecessor; a pushed agent moves if it can).
+    """
+
+    preset: str = "tiny"
+    bind: bool = True
+    shield: bool = True
+
+    def model_config(self, fov: int):
+        """The :class:`separ_jax.model.config.ModelConfig` these settings build (``fov``: m)."""
+        from separ_jax.model.config import make_config
+
+        return make_config(self.preset, fov=fov, bind=self.bind, shield=self.shield)
+
+
+@dataclasses.dataclass(frozen=True)
 class PPOSettings:
-    """PPO as in MAT: per-agent clipped ratios with the joint advantage.
+    """PPO as in MAT's reference trainer: per-agent clipped ratios, each weighted by its agent's
+    own advantage (``loss.advantage``).
 
     Attributes:
       lr: Adam learning rate. max_grad_norm: global gradient-norm clip.
@@ -79,6 +103,10 @@ class PPOSettings:
       clip: ratio clip ε. epochs: passes over each rollout. minibatches: splits of the B envs.
       value_coef: weight of the value loss (Huber, ``huber_delta``; MAT's choice).
       entropy_coef: entropy bonus weight.
+      value_norm: normalise the value targets with running statistics of the returns
+        (:func:`separ_jax.losses.update_value_stats`): the value head predicts standardised
+        returns, so the value loss scale does not grow with the reward scale or with N (the
+        ``partial`` reward mode sums N - 1 rewards). Values are de-normalised for GAE.
     """
 
     lr: float = 5e-4
@@ -91,6 +119,7 @@ class PPOSettings:
     value_coef: float = 0.5
     huber_delta: float = 10.0
     entropy_coef: float = 0.01
+    value_norm: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +134,11 @@ class LossSettings:
       bc_source: ``visited`` (expert labels on the states the policy visits, DAgger-style),
         ``expert`` (an extra expert-driven rollout per iteration) or ``both``.
       order: decoding order: ``index`` | ``random`` (fresh per step) | ``priority`` (the
-        expert's priority order).
+        expert's priority order) | ``commit`` (the order in which PIBT fixed each agent's
+        move in this state, so that each BC label follows from the decisions before it).
+      advantage: ``per_agent`` (SPEC §6: agent i's ratio weighted by the GAE of its own reward
+        under ``env.reward_mode`` with its own value, normalised over the batch) or ``joint``
+        (the mean over agents of those advantages, every agent weighted by the team's).
     """
 
     rl_weight: float = 1.0
@@ -113,7 +146,8 @@ class LossSettings:
     bc_weight_final: float = 0.1
     bc_decay_iterations: int = 0
     bc_source: str = "visited"
-    order: str = "index"
+    order: str = "commit"
+    advantage: str = "per_agent"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +159,7 @@ class TrainConfig:
       iterations: total iterations K.
       chunk: iterations per compiled ``lax.scan`` between host returns (logging, checkpoints).
       num_envs: B environments per rollout. rollout_steps: T steps per iteration.
-      model: model preset (``tiny``, ``small``, ``paper``).
+      model: the network (:class:`ModelSettings`; ``model = "tiny"`` still names the preset).
       checkpoint_every: iterations between checkpoints (rounded up to whole chunks).
       eval_episodes: greedy evaluation episodes after training (0: none).
       devices: data-parallel devices the environment batch is split over (1: no sharding,
@@ -137,19 +171,20 @@ class TrainConfig:
     chunk: int = 5
     num_envs: int = 8
     rollout_steps: int = 32
-    model: str = "tiny"
     checkpoint_every: int = 10
     eval_episodes: int = 16
     devices: int = 1
     env: EnvSettings = EnvSettings()
+    model: ModelSettings = ModelSettings()
     ppo: PPOSettings = PPOSettings()
     loss: LossSettings = LossSettings()
 
 
 # Decoding orders of the policy (separ_jax.policy.ORDERS holds the same names; the config keeps
 # its own copy so that reading a config does not import the model and the expert).
-ORDERS = ("index", "random", "priority")
+ORDERS = ("index", "random", "priority", "commit")
 BC_SOURCES = ("visited", "expert", "both")
+ADVANTAGES = ("per_agent", "joint")
 
 # Choice-valued keys. The env's lists are env/types.py's (EnvConfig also checks them itself);
 # the model presets are the model's own.
@@ -160,7 +195,8 @@ CHOICES = {
     "env.goal_reward": GOAL_REWARDS,
     "loss.bc_source": BC_SOURCES,
     "loss.order": ORDERS,
-    "model": tuple(MODEL_PRESETS),
+    "loss.advantage": ADVANTAGES,
+    "model.preset": tuple(MODEL_PRESETS),
 }
 # Range checks of the training keys; ``env.*`` values are checked by EnvConfig.__post_init__.
 POSITIVE = {"iterations", "chunk", "num_envs", "rollout_steps", "checkpoint_every",
@@ -175,6 +211,17 @@ UNIT = {"ppo.gamma", "ppo.gae_lambda"}
 ALIASES = {
     "env.agents": "env.num_agents",
     "env.episode_steps": "env.max_steps",
+    "model": "model.preset",
+}
+
+# What a key absent from an older run's config meant then (the behaviour before the key
+# existed), for :func:`from_dict`: a run directory or checkpoint written before these keys
+# resumes exactly as it was trained, whatever today's defaults are.
+LEGACY_VALUES = {
+    "model.bind": False,
+    "model.shield": False,
+    "loss.advantage": "joint",
+    "ppo.value_norm": False,
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -385,7 +432,10 @@ def to_toml(config: TrainConfig) -> str:
 def from_dict(flat: dict[str, Any]) -> TrainConfig:
     """Rebuild a config from :func:`flatten` output (e.g. a checkpoint's metadata).
 
-    Metadata written before the env keys were renamed (``env.agents``, ``env.episode_steps``)
-    reads through :data:`ALIASES`; keys it lacks (fields added since) take their defaults.
+    Metadata written before the env keys were renamed (``env.agents``, ``env.episode_steps``,
+    ``model``) reads through :data:`ALIASES`; keys it lacks take the value they stood for when
+    it was written (:data:`LEGACY_VALUES`), or else their defaults.
     """
-    return apply_overrides(TrainConfig(), flat, source="checkpoint config")
+    given = {ALIASES.get(k, k) for k in flat}
+    legacy = {k: v for k, v in LEGACY_VALUES.items() if k not in given}
+    return apply_overrides(TrainConfig(), {**legacy, **flat}, source="checkpoint config")

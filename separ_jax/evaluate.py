@@ -32,7 +32,7 @@ from separ_jax.policy import SeparPolicy
 def separ_policy(config: TrainConfig, env: Environment, mode: str) -> SeparPolicy:
     """The trained network of ``config`` as an evaluation policy (``greedy`` or ``sample``),
     decoding in the order it was trained with."""
-    model = SeparModel(make_config(config.model, fov=config.env.fov))
+    model = SeparModel(config.model.model_config(config.env.fov))
     return SeparPolicy(model, env.num_agents, config.env.fov, order=config.loss.order, mode=mode)
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import optax
+from flax import struct
 from jax import lax
 
 # Added to the standard deviation when normalising advantages, so a batch of equal advantages
@@ -87,6 +88,68 @@ def joint_advantage(advantages: jax.Array) -> jax.Array:
     :func:`normalize` over the whole ``[T, B]`` batch. Dimensionless.
     """
     return normalize(jnp.mean(advantages, axis=-1))
+
+
+def per_agent_advantage(advantages: jax.Array) -> jax.Array:
+    """Per-agent advantages ``[T, B, N]`` (SPEC §6, MAT's reference trainer): agent i's own GAE,
+    :func:`normalize`-d over the whole ``[T, B, N]`` batch. Dimensionless.
+
+    Unlike :func:`joint_advantage` each agent's ratio is weighted by its own advantage, so the
+    reward modes (``individual``, ``partial``, ``global``) are different credit assignments.
+    """
+    return normalize(advantages)
+
+
+# ---------------------------------------------------------------------- value normalisation
+VALUE_STATS_BETA = 0.99
+"""EMA decay per update of :func:`update_value_stats` (about the last 100 iterations count)."""
+
+VALUE_STATS_MIN_VAR = 1e-2
+"""Lower bound of the normaliser's variance (MAPPO's ValueNorm): near-constant returns do not
+blow the normalised targets up."""
+
+
+@struct.dataclass
+class ValueStats:
+    """Running moments of the value targets (debiased exponential moving averages, as MAPPO's
+    ``ValueNorm``). All ``[]`` float32; the zero state means mean 0, std 1."""
+
+    mean: jax.Array  # EMA of the returns (biased towards 0; see ``debias``)
+    mean_sq: jax.Array  # EMA of the squared returns
+    debias: jax.Array  # 1 - beta^updates: divides the EMAs into unbiased estimates
+
+    @classmethod
+    def zeros(cls) -> "ValueStats":
+        z = jnp.zeros((), jnp.float32)
+        return cls(mean=z, mean_sq=z, debias=z)
+
+
+def update_value_stats(stats: ValueStats, returns: jax.Array, beta: float = VALUE_STATS_BETA) -> ValueStats:
+    """``stats`` after one batch of value targets ``returns [...]`` (return units)."""
+    return ValueStats(mean=beta * stats.mean + (1.0 - beta) * jnp.mean(returns),
+                      mean_sq=beta * stats.mean_sq + (1.0 - beta) * jnp.mean(jnp.square(returns)),
+                      debias=beta * stats.debias + (1.0 - beta))
+
+
+def value_moments(stats: ValueStats) -> tuple[jax.Array, jax.Array]:
+    """``(mean, std)`` float32 scalars of the normaliser (0 and 1 before the first update)."""
+    seen = stats.debias > 0
+    d = jnp.where(seen, stats.debias, 1.0)
+    mean = jnp.where(seen, stats.mean / d, 0.0)
+    var = jnp.where(seen, jnp.maximum(stats.mean_sq / d - mean**2, VALUE_STATS_MIN_VAR), 1.0)
+    return mean, jnp.sqrt(var)
+
+
+def normalize_values(x: jax.Array, stats: ValueStats) -> jax.Array:
+    """Return units -> the value head's standardised units (``(x - mean) / std``)."""
+    mean, std = value_moments(stats)
+    return (x - mean) / std
+
+
+def denormalize_values(x: jax.Array, stats: ValueStats) -> jax.Array:
+    """The value head's standardised units -> return units (``x * std + mean``)."""
+    mean, std = value_moments(stats)
+    return x * std + mean
 
 
 # --------------------------------------------------------------------------------------- PPO

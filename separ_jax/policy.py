@@ -11,6 +11,10 @@ features on expert-visited states). ``labels=True`` also computes PIBT's joint a
 visited state (``extras["expert_actions"]``, the DAgger labels of behaviour cloning); the
 ``expert`` mode needs them.
 
+With ``model.config.bind`` or ``shield`` the network also reads the agents' cells and the map
+(:func:`geometry_of`); ``order="commit"`` runs PIBT on every state to decode in PIBT's commit
+order (:func:`experts.pibt.plan_with_order`).
+
 State (:class:`SeparState`, every leaf ``[B, ...]``): the PIBT tie-breaks of the episode (the
 expert's and the ``priority`` order's), the LSTM carry and the flags "the next observation
 starts an episode". Its fields are laid out in the order of the training state before the
@@ -30,6 +34,7 @@ from env.types import EnvState
 from experts import pibt
 from separ_jax.config import ORDERS
 from separ_jax.model.api import SeparModel
+from separ_jax.model.geometry import Geometry
 from separ_jax.model.types import LSTMCarry
 
 MODES = ("sample", "greedy", "expert")
@@ -45,18 +50,30 @@ class SeparState:
 
 
 def decoding_order(mode: str, key: jax.Array, env_params, env_states: EnvState, expert_states: pibt.PIBTState,
-                   params_axis: Optional[int] = None) -> jax.Array:
+                   params_axis: Optional[int] = None, commit_order: Optional[jax.Array] = None) -> jax.Array:
     """``[B, N]`` int32 decoding orders (position -> agent) for a batch of environments.
 
     ``mode`` (static): ``index`` (0..N-1), ``random`` (a fresh permutation per environment
-    from ``key``) or ``priority`` (the PIBT expert's priority order of each state).
+    from ``key``), ``priority`` (the PIBT expert's priority order of each state) or ``commit``
+    (``commit_order``: the order in which PIBT fixed each agent's move, from
+    :func:`experts.pibt.plan_with_order`).
     """
     b, n = env_states.positions.shape[:2]
+    if mode == "commit":
+        if commit_order is None:
+            raise ValueError("the commit order comes from PIBT's plan: pass commit_order")
+        return commit_order.astype(jnp.int32)
     if mode == "random":
         return jax.vmap(lambda k: jax.random.permutation(k, n))(jax.random.split(key, b)).astype(jnp.int32)
     if mode == "priority":
         return jax.vmap(pibt.priority_order, in_axes=(params_axis, 0, 0))(env_params, env_states, expert_states).astype(jnp.int32)
     return jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (b, n))
+
+
+def geometry_of(env_params, env_states: EnvState, params_axis: Optional[int] = None) -> Geometry:
+    """The decoder's grid input for a batch: ``positions [B, N, 2]`` and the map ``[H, W]``
+    (one map) or ``[B, H, W]`` (``params_axis == 0``: one map per environment)."""
+    return Geometry(positions=env_states.positions, obstacles=env_params.obstacles)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +84,8 @@ class SeparPolicy:
       model: the :class:`SeparModel` (its parameters come in as ``params``).
       num_agents: N.
       observation_fov: m of the observation it reads.
-      order: decoding order ``index`` | ``random`` | ``priority`` (see :func:`decoding_order`).
+      order: decoding order ``index`` | ``random`` | ``priority`` | ``commit`` (see
+        :func:`decoding_order`; ``commit`` runs PIBT on every state, labels or not).
       mode: ``sample`` | ``greedy`` | ``expert`` (see the module docstring).
       labels: compute PIBT's action on every state (``extras["expert_actions"]``).
     """
@@ -104,10 +122,14 @@ class SeparPolicy:
         """
         k_order, k_act = keys[0], keys[1]
         b, n = obs.shape[:2]
-        expert_state, labels = state.expert, None
-        if self.labels:
+        expert_state, labels, commit = state.expert, None, None
+        if self.order == "commit":
+            labels, commit, expert_state = jax.vmap(pibt.plan_with_order, in_axes=(params_axis, 0, 0))(
+                env_params, env_states, state.expert)
+        elif self.labels:
             labels, expert_state = jax.vmap(pibt.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state.expert)
-        order = decoding_order(self.order, k_order, env_params, env_states, state.expert, params_axis)
+        order = decoding_order(self.order, k_order, env_params, env_states, state.expert, params_axis, commit)
+        geometry = geometry_of(env_params, env_states, params_axis) if self.model.config.uses_geometry else None
         if self.mode == "expert":
             feats = self.model.features(params, obs, state.carry, state.reset)
             actions, carry = labels, feats.carry
@@ -115,10 +137,10 @@ class SeparPolicy:
         else:
             greedy = self.mode == "greedy"
             out = self.model.act(params, obs, state.carry, state.reset, None, order, None if greedy else k_act,
-                                 greedy=greedy)
+                                 greedy=greedy, geometry=geometry)
             actions, log_probs, values, carry = out.actions, out.log_probs, out.values, out.carry
         extras = {"order": order, "log_probs": log_probs, "values": values, "reset": state.reset}
-        if labels is not None:
+        if self.labels:
             extras["expert_actions"] = labels
         new_state = SeparState(expert=expert_state, carry=carry, reset=jnp.zeros((b, n), bool))
         return actions, new_state, extras

@@ -14,9 +14,12 @@ reached only through :class:`separ_jax.model.api.SeparModel`. One iteration:
      state (DAgger-style); truncated episodes are bootstrapped with the value of the true
      final state. Optionally (``loss.bc_source`` ``expert``/``both``) a second stream driven by
      the expert, for BC on expert-visited states.
-  2. GAE per agent; the *joint* advantage is the mean over agents of the per-agent advantages
-     (= GAE of the mean reward with the mean value, by linearity), normalised over the batch
-     (:func:`separ_jax.losses.joint_advantage`).
+  2. GAE per agent from agent i's reward (under ``env.reward_mode``) and its own value V_i
+     (:meth:`Trainer.advantages`). ``loss.advantage = per_agent`` (SPEC §6) weights agent i's
+     ratio by its own advantage, normalised over ``[T, B, N]``; ``joint`` by the mean over
+     agents (= GAE of the mean reward with the mean value, by linearity), normalised over
+     ``[T, B]``. With ``ppo.value_norm`` the value head predicts standardised returns (running
+     moments in the state, :class:`separ_jax.losses.ValueStats`).
   3. ``ppo.epochs`` x ``ppo.minibatches`` (over environments; each minibatch keeps whole
      trajectories so the LSTM replays from the carry stored at the rollout's start). Per-agent
      ratios are taken in the rollout's own decoding order (stored with the transition). Loss:
@@ -47,7 +50,7 @@ from env.rollout import RolloutState, StepRecord, make_rollout, reset_streams
 from separ_jax import losses, parallel
 from separ_jax.config import TrainConfig
 from separ_jax.model.api import SeparModel
-from separ_jax.model.config import make_config
+from separ_jax.model.geometry import Geometry
 from separ_jax.policy import SeparPolicy
 
 
@@ -62,6 +65,9 @@ class RunnerState:
     key: jax.Array  # uint32[2] raw PRNG key (serialisable)
     iteration: jax.Array  # [] int32 iterations done
     nonfinite: jax.Array  # [] bool sticky: a non-finite loss or parameter was met
+    # Running moments of the value targets (ppo.value_norm), else None: a checkpoint written
+    # without them (before the key existed, or with it off) has the same arrays as before.
+    value_stats: Any = None
 
 
 @struct.dataclass
@@ -69,11 +75,12 @@ class Transition:
     """One rollout step for B envs (stacked to ``[T, B, ...]`` by the scan)."""
 
     obs: jax.Array  # [B, N, 13, m, m]
+    positions: jax.Array  # [B, N, 2] int32 the agents' cells (the decoder's geometry)
     reset: jax.Array  # [B, N] bool, this observation starts an episode
     order: jax.Array  # [B, N] int32 decoding order used (position -> agent)
     actions: jax.Array  # [B, N] int32 executed actions
     log_probs: jax.Array  # [B, N] behaviour log-probs (0 for expert-driven steps)
-    values: jax.Array  # [B, N] V(s_t) per agent
+    values: jax.Array  # [B, N] V(s_t) per agent (value-head units: standardised with ppo.value_norm)
     rewards: jax.Array  # [B, N]
     terminated: jax.Array  # [B] bool
     truncated: jax.Array  # [B] bool
@@ -89,7 +96,7 @@ def transition_of(step: StepRecord) -> Transition:
     x = step.extras
     final_values = step.final_values if step.final_values is not None else jnp.zeros_like(x["values"])
     return Transition(
-        obs=step.obs, reset=x["reset"], order=x["order"], actions=step.actions, log_probs=x["log_probs"],
+        obs=step.obs, positions=step.state.positions, reset=x["reset"], order=x["order"], actions=step.actions, log_probs=x["log_probs"],
         values=x["values"], rewards=step.rewards, terminated=step.info.terminated, truncated=step.info.truncated,
         final_values=final_values, expert_actions=x["expert_actions"], reached=step.info.reached_goal,
         delivered=step.info.delivered, blocked=step.info.blocked,
@@ -121,7 +128,7 @@ class Trainer:
         self.grid_map = grid_map if grid_map is not None else load_map(config.env.map)
         self.env = Environment(self.grid_map, config.env.env_config())
         self.tables = make_observation_tables(self.env)
-        self.model = SeparModel(make_config(config.model, fov=config.env.fov))
+        self.model = SeparModel(config.model.model_config(config.env.fov))
         n, fov = config.env.num_agents, config.env.fov
         self.behaviour = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="sample", labels=True)
         self.expert_driven = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="expert", labels=True)
@@ -164,21 +171,28 @@ class Trainer:
             policy=reset_streams(self.env, self.behaviour, k_pol, b, self.env.params),
             expert=reset_streams(self.env, self.expert_driven, k_exp, b, self.env.params),
             key=key, iteration=jnp.int32(0), nonfinite=jnp.array(False),
+            value_stats=losses.ValueStats.zeros() if self.config.ppo.value_norm else None,
         )
 
     # --------------------------------------------------------------------- learning
-    def loss(self, params, batch, bc_weight):
+    def loss(self, params, batch, bc_weight, obstacles=None):
         """The training objective of one minibatch: ``(total, stats)``.
 
-        ``batch = (traj [T, b], carry0 [b], joint_adv [T, b], returns [T, b, N], expert_batch)``
-        with ``expert_batch = (expert traj, its carry0)`` or ``None``.
+        ``batch = (traj [T, b], carry0 [b], advantages, targets [T, b, N], expert_batch)`` with
+        ``advantages`` ``[T, b]`` (``joint``) or ``[T, b, N]`` (``per_agent``), ``targets`` the
+        value targets in value-head units, and ``expert_batch = (expert traj, its carry0)`` or
+        ``None``. ``obstacles [H, W]``: the map, for a decoder that reads the geometry (default:
+        this trainer's map).
         """
         cfg = self.config
         ppo = cfg.ppo
-        traj, carry0, joint_adv, returns, expert_batch = batch
+        traj, carry0, advantages, returns, expert_batch = batch
+        obstacles = self.env.params.obstacles if obstacles is None else obstacles
+        geometry = lambda t: Geometry(positions=t.positions, obstacles=obstacles) if self.model.config.uses_geometry else None
         taken, labelled = self.model.evaluate_sequence_many(
-            params, traj.obs, carry0, traj.reset, None, traj.order, (traj.actions, traj.expert_actions))
-        surrogate, ppo_stats = losses.ppo_loss(taken.log_probs, traj.log_probs, joint_adv[..., None], ppo.clip)
+            params, traj.obs, carry0, traj.reset, None, traj.order, (traj.actions, traj.expert_actions), geometry(traj))
+        adv = advantages[..., None] if advantages.ndim == 2 else advantages
+        surrogate, ppo_stats = losses.ppo_loss(taken.log_probs, traj.log_probs, adv, ppo.clip)
         value_loss = losses.value_loss(taken.values, returns, ppo.huber_delta)
         mean_entropy = losses.entropy_bonus(taken.entropy)
         rl = surrogate + ppo.value_coef * value_loss - ppo.entropy_coef * mean_entropy
@@ -186,7 +200,8 @@ class Trainer:
         if expert_batch is not None:
             e_traj, e_carry0 = expert_batch
             (e_labelled,) = self.model.evaluate_sequence_many(
-                params, e_traj.obs, e_carry0, e_traj.reset, None, e_traj.order, (e_traj.expert_actions,))
+                params, e_traj.obs, e_carry0, e_traj.reset, None, e_traj.order, (e_traj.expert_actions,),
+                geometry(e_traj))
             bc_terms.append(losses.negative_log_likelihood(e_labelled.log_probs))
         bc = sum(bc_terms) / len(bc_terms)
         total = (cfg.loss.rl_weight * rl if cfg.loss.rl_weight > 0 else 0.0) + bc_weight * bc
@@ -194,7 +209,29 @@ class Trainer:
                  "bc_loss": bc, **ppo_stats}
         return total, stats
 
-    def _update(self, runner: RunnerState, traj, carry0, joint_adv, returns, expert_traj, expert_carry0, key):
+    def advantages(self, runner: RunnerState, traj: Transition, last_values: jax.Array):
+        """GAE of one rollout: ``(advantages, value targets, value_stats)``.
+
+        ``advantages``: ``[T, B]`` (``loss.advantage = joint``) or ``[T, B, N]`` (``per_agent``),
+        normalised; ``targets [T, B, N]`` in value-head units; with ``ppo.value_norm`` the
+        stored values are de-normalised with the stats the rollout ran with, and the targets
+        normalised with the stats updated on this rollout's returns.
+        """
+        cfg = self.config
+        values, final_values, last = traj.values, traj.final_values, last_values
+        stats = runner.value_stats
+        if cfg.ppo.value_norm:
+            values, final_values, last = (losses.denormalize_values(x, stats) for x in (values, final_values, last))
+        adv, returns = losses.gae(traj.rewards, values, last, traj.terminated, traj.truncated,
+                                  final_values, cfg.ppo.gamma, cfg.ppo.gae_lambda)
+        if cfg.ppo.value_norm:
+            stats = losses.update_value_stats(stats, returns)
+            returns = losses.normalize_values(returns, stats)
+        adv = losses.per_agent_advantage(adv) if cfg.loss.advantage == "per_agent" else losses.joint_advantage(adv)
+        return adv, returns, stats
+
+    def _update(self, runner: RunnerState, traj, carry0, advantages, returns, expert_traj, expert_carry0, key,
+                obstacles=None):
         cfg = self.config
         mb = cfg.ppo.minibatches
         size = cfg.num_envs // mb
@@ -209,9 +246,9 @@ class Trainer:
 
             def minibatch(carry, idx):
                 params, opt_state, bad = carry
-                batch = (take(traj, idx, 1), take(carry0, idx, 0), jnp.take(joint_adv, idx, 1), jnp.take(returns, idx, 1),
+                batch = (take(traj, idx, 1), take(carry0, idx, 0), jnp.take(advantages, idx, 1), jnp.take(returns, idx, 1),
                          None if expert_traj is None else (take(expert_traj, idx, 1), take(expert_carry0, idx, 0)))
-                (loss, stats), grads = grad_fn(params, batch, bc_weight)
+                (loss, stats), grads = grad_fn(params, batch, bc_weight, obstacles)
                 updates, new_opt = self.optimizer.update(grads, opt_state, params)
                 new_params = optax.apply_updates(params, updates)
                 finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new_params)]))
@@ -242,15 +279,13 @@ class Trainer:
         policy, traj = self.rollout(runner.params, env_params, tables, start, k_roll)
         obs = observe_batch(env_params, policy.env, tables, cfg.env.fov)
         last = self.model.encode(runner.params, obs, policy.policy.carry, policy.policy.reset).values
-        advantages, returns = losses.gae(traj.rewards, traj.values, last, traj.terminated, traj.truncated,
-                                         traj.final_values, cfg.ppo.gamma, cfg.ppo.gae_lambda)
-        joint_adv = losses.joint_advantage(advantages)
+        advantages, returns, value_stats = self.advantages(runner, traj, last)
         expert_stream, expert_traj, expert_carry0 = runner.expert, None, None
         if cfg.loss.bc_source in ("expert", "both"):
             expert_carry0 = runner.expert.policy.carry
             expert_stream, expert_traj = self.expert_rollout(runner.params, env_params, tables, runner.expert, k_eroll)
-        params, opt_state, bad, stats = self._update(runner, traj, start.policy.carry, joint_adv, returns,
-                                                     expert_traj, expert_carry0, k_upd)
+        params, opt_state, bad, stats = self._update(runner, traj, start.policy.carry, advantages, returns,
+                                                     expert_traj, expert_carry0, k_upd, env_params.obstacles)
         steps = cfg.rollout_steps * cfg.num_envs
         metrics = dict(stats)
         metrics.update(
@@ -259,11 +294,12 @@ class Trainer:
             deliveries_per_step=jnp.sum(traj.delivered) / steps,
             collisions_per_step=jnp.sum(traj.blocked) / steps,
             expert_agreement=jnp.mean(traj.actions == traj.expert_actions),
-            value_mean=jnp.mean(traj.values),
+            value_mean=jnp.mean(traj.values if value_stats is None
+                                else losses.denormalize_values(traj.values, runner.value_stats)),
             nonfinite=bad,
         )
         runner = runner.replace(params=params, opt_state=opt_state, policy=policy, expert=expert_stream, key=key,
-                                iteration=runner.iteration + 1, nonfinite=bad)
+                                iteration=runner.iteration + 1, nonfinite=bad, value_stats=value_stats)
         return runner, metrics
 
     def _run_chunk(self, runner: RunnerState, env_params, tables, length: int):

@@ -3,9 +3,11 @@
 Written from the algorithm (Kei18/pypibt ``funcPIBT``) and the rules in the docstring of
 ``experts/pibt.py``, independently of the JAX code: the recursion is real recursion, the
 priorities come from Python's ``sorted`` on tuples, candidates from per-agent Python lists.
-For identical inputs both must return identical joint actions.
+For identical inputs both must return identical joint actions, and the same commit order (the
+order of the agents' final assignments in the recursion: each agent's last write of ``q_to``).
 
     actions = plan_reference(params, state, expert_state)   # [N] int, env encoding
+    actions, commit_order = plan_with_order_reference(params, state, expert_state, tiebreak="rotation")
 
 ``params``/``state``/``expert_state`` may be JAX or numpy containers; everything is converted to
 numpy once. The benchmark ``benchmarks/expert_throughput.py`` times this as the numpy baseline.
@@ -24,9 +26,16 @@ _NOOP = 0
 
 
 class ReferencePIBT:
-    """PIBT over one map: build it once from the map constants, then :meth:`step` per state."""
+    """PIBT over one map: build it once from the map constants, then :meth:`step` per state.
 
-    def __init__(self, obstacles, distances, goal_cells, cell_goal):
+    ``tiebreak`` orders equally good moves as :func:`experts.pibt.plan`'s argument of that name:
+    ``"path"`` (default) or ``"rotation"``.
+    """
+
+    def __init__(self, obstacles, distances, goal_cells, cell_goal, tiebreak: str = "path"):
+        if tiebreak not in ("path", "rotation"):
+            raise ValueError(f"unknown tiebreak {tiebreak!r}")
+        self.tiebreak_rule = tiebreak
         self.obstacles = np.asarray(obstacles, bool)
         self.h, self.w = self.obstacles.shape
         self.distances = np.asarray(distances)
@@ -34,9 +43,9 @@ class ReferencePIBT:
         self.cell_goal = np.asarray(cell_goal)
 
     @classmethod
-    def from_params(cls, params) -> "ReferencePIBT":
+    def from_params(cls, params, tiebreak: str = "path") -> "ReferencePIBT":
         return cls(np.asarray(params.obstacles), np.asarray(params.distances),
-                   np.asarray(params.goal_cells), np.asarray(params.cell_goal))
+                   np.asarray(params.goal_cells), np.asarray(params.cell_goal), tiebreak)
 
     def _load(self, positions, goals, phases, steps_since_goal, time, tiebreak) -> None:
         self.pos = [tuple(int(x) for x in p) for p in np.asarray(positions)]
@@ -51,6 +60,7 @@ class ReferencePIBT:
         self.occupied_nxt: dict = {}
         self.q_to: list = [None] * self.n
         self.act: list = [None] * self.n
+        self.assigned: list = []  # agents in the order of their assignments (with repeats)
 
     # ------------------------------------------------------------------ rules
     def on_goal(self, i: int) -> bool:
@@ -77,7 +87,12 @@ class ReferencePIBT:
             if not (0 <= v[0] < self.h and 0 <= v[1] < self.w) or self.obstacles[v]:
                 continue
             if self.goals[i] >= 0:
-                key = (int(self.distances[self.goals[i], v[0], v[1]]), self.rotation_rank(i, a))
+                d = int(self.distances[self.goals[i], v[0], v[1]])
+                closer = d < int(self.distances[self.goals[i], r, c])
+                # "path": the closer moves in action order (LEFT < RIGHT < UP < DOWN), the
+                # observation's shortest-path tie-break; everything else rotates.
+                rank = a - 1 if self.tiebreak_rule == "path" and closer else self.rotation_rank(i, a)
+                key = (d, rank)
             elif a == _NOOP:
                 key = (-1,)  # an idle agent stays unless pushed
             else:
@@ -97,11 +112,13 @@ class ReferencePIBT:
                 continue
             self.q_to[i], self.act[i] = v, a
             self.occupied_nxt[v] = i
+            self.assigned.append(i)
             if j is not None and j != i and self.q_to[j] is None and not self.func_pibt(j):
                 continue  # priority inheritance failed: backtrack, try the next candidate
             return True
         self.q_to[i], self.act[i] = self.pos[i], _NOOP
         self.occupied_nxt[self.pos[i]] = i
+        self.assigned.append(i)
         return False
 
     def step(self, positions, goals, phases, steps_since_goal, time, tiebreak) -> np.ndarray:
@@ -118,15 +135,30 @@ class ReferencePIBT:
                 self.func_pibt(i)
         return np.asarray(self.act, dtype=np.int32)
 
+    def commit_order(self) -> np.ndarray:
+        """``[N]`` int32 of the last :meth:`step`: the agents ordered by their final assignment."""
+        last = {i: k for k, i in enumerate(self.assigned)}  # later assignments overwrite
+        return np.asarray(sorted(range(self.n), key=last.__getitem__), dtype=np.int32)
+
     def plan(self, state, expert_state) -> np.ndarray:
         """:meth:`step` on an env state and a ``PIBTState`` (JAX or numpy leaves)."""
         return self.step(state.positions, state.goals, state.phases, state.steps_since_goal,
                          np.asarray(state.time), expert_state.tiebreak)
 
+    def plan_with_order(self, state, expert_state) -> tuple[np.ndarray, np.ndarray]:
+        """``(actions [N], commit_order [N])`` int32 for one state."""
+        actions = self.plan(state, expert_state)
+        return actions, self.commit_order()
 
-def plan_reference(params, state, expert_state) -> np.ndarray:
+
+def plan_reference(params, state, expert_state, tiebreak: str = "path") -> np.ndarray:
     """The reference joint action ``[N]`` int32 for one environment (numpy in, numpy out)."""
-    return ReferencePIBT.from_params(params).plan(state, expert_state)
+    return ReferencePIBT.from_params(params, tiebreak).plan(state, expert_state)
+
+
+def plan_with_order_reference(params, state, expert_state, tiebreak: str = "path") -> tuple[np.ndarray, np.ndarray]:
+    """``(actions [N], commit_order [N])`` int32 of the reference for one environment."""
+    return ReferencePIBT.from_params(params, tiebreak).plan_with_order(state, expert_state)
 
 
 def next_positions(positions: np.ndarray, actions: np.ndarray) -> np.ndarray:

@@ -38,6 +38,7 @@ def test_random_policy_collides_lmapf_json(capsys):
     assert status == 0
     report = json.loads(out)
     assert KEYS <= set(report) and report["collisions"] > 0
+    assert report["blocked_per_agent_step"] == pytest.approx(report["collisions"] / (12 * 24))
 
 
 def test_expert_mapf_text_reports_success_soc_makespan(capsys, tmp_path):

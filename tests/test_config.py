@@ -39,7 +39,7 @@ def test_presets_and_overrides_compose(tmp_path):
     cfg_file = tmp_path / "c.toml"
     cfg_file.write_text('num_envs = 4\n[ppo]\nlr = 0.001\n[env]\nmap = "warehouse_small"\n')
     cfg = resolve_config("smoke", str(cfg_file), ["ppo.lr=3e-4", "env.num_agents=6", "loss.order=random"])
-    assert cfg.iterations == 2 and cfg.model == "tiny"  # from the preset
+    assert cfg.iterations == 2 and cfg.model.preset == "tiny"  # from the preset
     assert cfg.num_envs == 4 and cfg.env.map == "warehouse_small"  # from the file
     assert cfg.ppo.lr == 3e-4 and cfg.env.num_agents == 6 and cfg.loss.order == "random"  # --set wins
 
@@ -86,7 +86,7 @@ def test_env_config_of_the_training_config():
 
 
 def test_old_env_key_names_are_aliases(tmp_path):
-    assert ALIASES == {"env.agents": "env.num_agents", "env.episode_steps": "env.max_steps"}
+    assert ALIASES == {"env.agents": "env.num_agents", "env.episode_steps": "env.max_steps", "model": "model.preset"}
     cfg = resolve_config("demo", None, ["env.agents=6", "env.episode_steps=40"])
     assert (cfg.env.num_agents, cfg.env.max_steps) == (6, 40)
     # A run directory's config.toml from before the rename, and its checkpoint metadata.
@@ -106,6 +106,28 @@ def test_old_env_key_names_are_aliases(tmp_path):
     assert "env.agents" not in flatten(from_file) and "env.episode_steps" not in flatten(from_file)
 
 
+def test_coordination_keys_and_what_an_older_run_meant():
+    cfg = resolve_config("demo", None, ["model.bind=true", "model.shield=false", "loss.advantage=joint",
+                                        "loss.order=commit", "ppo.value_norm=true"])
+    assert (cfg.model.bind, cfg.model.shield, cfg.loss.advantage, cfg.loss.order, cfg.ppo.value_norm) == (
+        True, False, "joint", "commit", True)
+    model = cfg.model.model_config(cfg.env.fov)
+    assert (model.bind, model.shield, model.fov) == (True, False, cfg.env.fov)
+    assert resolve_config("demo", None, ["model=small"]).model.preset == "small"  # the old key names the preset
+    with pytest.raises(InputError, match="loss.advantage must be one of per_agent, joint"):
+        resolve_config("demo", None, ["loss.advantage=team"])
+    with pytest.raises(InputError, match="model.bind must be bool"):
+        resolve_config("demo", None, ["model.bind=maybe"])
+    # A checkpoint's metadata from before these keys: the behaviour of then, whatever the defaults.
+    meta = {k: v for k, v in flatten(TrainConfig()).items()
+            if k not in ("model.bind", "model.shield", "loss.advantage", "ppo.value_norm", "model.preset")}
+    meta["model"] = "tiny"
+    old = from_dict(meta)
+    assert (old.model.preset, old.model.bind, old.model.shield, old.loss.advantage, old.ppo.value_norm) == (
+        "tiny", False, False, "joint", False)
+    assert from_dict(flatten(cfg)) == cfg  # a new run's metadata reads back as written
+
+
 def test_resume_reads_an_old_run_directory(tmp_path, capsys):
     (tmp_path / "config.toml").write_text('[env]\nagents = 5\nepisode_steps = 24\n')
     assert main(["train", "--resume", "--out", str(tmp_path), "--print-config"]) == 0
@@ -118,7 +140,7 @@ def test_choice_lists_are_the_env_constants():
     assert CHOICES["env.collision"] is env_types.COLLISION_RULES
     assert CHOICES["env.reward_mode"] is env_types.REWARD_MODES
     assert CHOICES["env.goal_reward"] is env_types.GOAL_REWARDS
-    assert CHOICES["model"] == tuple(MODEL_PRESETS)
+    assert CHOICES["model.preset"] == tuple(MODEL_PRESETS)
     # The commands' --task/--collision take the same lists.
     parser = build_parser()
     commands = next(a for a in parser._actions if a.dest == "command").choices

@@ -393,3 +393,113 @@ def test_masked_bc_from_logits_equals_masked_teacher_forced_log_probs():
     got = bc_loss(dec.logits, actions.reshape(t * b, n), mask)
     assert int(jnp.sum(~mask)) > 0
     exact(got, want)  # bit for bit here too (eager, one [T*B, N] batch)
+
+
+# ------------------------------------------------ 7. per-agent credit and value normalisation
+from separ_jax.losses import (  # noqa: E402
+    ValueStats,
+    denormalize_values,
+    normalize_values,
+    per_agent_advantage,
+    update_value_stats,
+    value_moments,
+)
+
+
+def test_per_agent_advantage_normalises_over_every_agent():
+    adv = jnp.asarray(np.random.default_rng(0).normal(size=(5, 3, 4)) * 7 + 2, jnp.float32)
+    got = np.asarray(per_agent_advantage(adv))
+    assert got.shape == (5, 3, 4)
+    np.testing.assert_allclose(got.mean(), 0.0, atol=1e-5)
+    np.testing.assert_allclose(got.std(), 1.0, atol=1e-4)
+    # order preserved per element (an affine map), unlike the joint advantage's mean over agents
+    np.testing.assert_allclose(got, (np.asarray(adv) - np.asarray(adv).mean()) / np.asarray(adv).std(), atol=1e-4)
+
+
+def test_value_stats_debiased_moments_and_round_trip():
+    stats = ValueStats.zeros()
+    mean, std = value_moments(stats)
+    assert float(mean) == 0.0 and float(std) == 1.0  # nothing seen: the identity
+    x = jnp.asarray(np.random.default_rng(1).normal(loc=30.0, scale=4.0, size=(200,)), jnp.float32)
+    stats = update_value_stats(stats, x)
+    mean, std = value_moments(stats)
+    # one update of a debiased EMA is exactly the batch's moments
+    np.testing.assert_allclose(float(mean), float(jnp.mean(x)), rtol=1e-4)
+    np.testing.assert_allclose(float(std), float(jnp.std(x)), rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(denormalize_values(normalize_values(x, stats), stats)), np.asarray(x), rtol=1e-5)
+    for _ in range(3):  # more batches of the same law keep the estimate
+        stats = update_value_stats(stats, x + 1.0)
+    mean, _ = value_moments(stats)
+    assert 30.0 < float(mean) < 32.0
+    tiny = update_value_stats(ValueStats.zeros(), jnp.full((10,), 5.0))
+    assert float(value_moments(tiny)[1]) == pytest.approx(0.1)  # variance floor 1e-2
+
+
+def _reward_modes(individual, alpha=0.5):
+    """The env's three reward modes from individual rewards ``[T, B, N]`` (env.rewards)."""
+    from env.rewards import shape_rewards
+    from env.types import EnvConfig
+
+    out = {}
+    for mode in ("individual", "global", "partial"):
+        cfg = EnvConfig(num_agents=individual.shape[-1], reward_mode=mode, reward_alpha=alpha)
+        out[mode] = jax.vmap(jax.vmap(lambda r: shape_rewards(cfg, r)))(individual)
+    return out
+
+
+def _trainer_for(advantage, value_norm=False):
+    from separ_jax.config import resolve_config
+    from separ_jax.train import Trainer
+
+    config = resolve_config("smoke", overrides=[f"loss.advantage={advantage}", f"ppo.value_norm={value_norm}"])
+    return Trainer(config)  # construction compiles nothing
+
+
+def test_reward_modes_give_different_policy_gradients_with_per_agent_credit():
+    traj, last, rng = random_rollout(5, n_len=4)
+    grads = {}
+    for advantage in ("per_agent", "joint"):
+        trainer = _trainer_for(advantage)
+        runner = types.SimpleNamespace(value_stats=None)
+        for mode, rewards in _reward_modes(traj.rewards).items():
+            t = types.SimpleNamespace(**{**vars(traj), "rewards": rewards})
+            adv, _, _ = trainer.advantages(runner, t, last)
+            adv = adv[..., None] if adv.ndim == 2 else adv
+            g = jax.grad(lambda lp: ppo_loss(lp, traj.log_probs, adv, 0.2)[0])(traj.log_probs)
+            grads[advantage, mode] = np.asarray(g)
+    modes = ("individual", "global", "partial")
+    for i, a in enumerate(modes):
+        for b in modes[i + 1:]:
+            assert np.abs(grads["per_agent", a] - grads["per_agent", b]).max() > 1e-4, (a, b)
+    # The joint advantage cannot tell individual from global credit (the mean of the rewards is
+    # the same): the reason per-agent credit exists.
+    np.testing.assert_allclose(grads["joint", "individual"], grads["joint", "global"], atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_joint_advantage_in_the_trainer_is_bit_exact_with_the_old_code(seed):
+    traj, last, _ = random_rollout(seed)
+    trainer = _trainer_for("joint")
+    adv, returns, stats = trainer.advantages(types.SimpleNamespace(value_stats=None), traj, last)
+    ppo = trainer.config.ppo
+    j_old, r_old = _OldTrainer(ppo.gamma, ppo.gae_lambda)._advantages(traj, last)
+    exact(adv, j_old)
+    exact(returns, r_old)
+    assert stats is None
+
+
+def test_value_norm_targets_are_standardised_and_values_denormalised():
+    traj, last, _ = random_rollout(2)
+    scaled = types.SimpleNamespace(**{**vars(traj), "rewards": traj.rewards * 50.0 + 20.0})
+    trainer = _trainer_for("per_agent", value_norm=True)
+    stats0 = update_value_stats(ValueStats.zeros(), jnp.asarray([10.0, 30.0]))
+    adv, targets, stats = trainer.advantages(types.SimpleNamespace(value_stats=stats0), scaled, last)
+    assert adv.shape == traj.rewards.shape
+    # GAE ran in return units on the de-normalised values ...
+    values = denormalize_values(scaled.values, stats0)
+    finals = denormalize_values(scaled.final_values, stats0)
+    _, returns = gae(scaled.rewards, values, denormalize_values(last, stats0), scaled.terminated, scaled.truncated,
+                     finals, trainer.config.ppo.gamma, trainer.config.ppo.gae_lambda)
+    np.testing.assert_allclose(np.asarray(denormalize_values(targets, stats)), np.asarray(returns), rtol=1e-4, atol=1e-3)
+    # ... and the targets are O(1) whatever the reward scale
+    assert float(jnp.abs(targets).max()) < 10.0 < float(jnp.abs(returns).max())

@@ -1,5 +1,6 @@
-"""The jittable PIBT expert: pinned to the recursive numpy reference, conflict-free on every
-map family, the documented priorities and tie-breaks, batching and compile-once.
+"""The jittable PIBT expert: pinned to the recursive numpy reference (actions and commit order,
+both tie-breaks), conflict-free on every map family, the documented priorities and tie-breaks,
+the commit order's properties, batching and compile-once.
 
 Compilation dominates the cost of these tests, so maps are padded to shared shapes and run as
 one vmapped program per setting (experts.batching), and agent counts come from a small set.
@@ -7,6 +8,7 @@ one vmapped program per setting (experts.batching), and agent counts come from a
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import chex
@@ -21,12 +23,15 @@ from env.analysis import largest_component_mask
 from env.environment import Environment, Instance
 from env.map_specs import load_map
 from env.maps import load_movingai_map, load_pogema_map, make_map, parse_pogema_string
+from env.paths import shortest_path_action
+from env.rollout import make_rollout, reset_episodes
 from env.types import DOWN, DROPPING, IDLE, LEFT, NOOP, PICKING, RIGHT, UP, EnvConfig, EnvParams
 from env.warehouse import PRESETS
 from experts import pibt
 from experts.batching import pad_map, stack_params
+from experts.policies import PIBTPolicy
 from experts.rollout import baseline_rollout
-from pibt_reference import ReferencePIBT, next_positions, plan_reference
+from pibt_reference import ReferencePIBT, next_positions, plan_reference, plan_with_order_reference
 
 ROOM = """
 .......
@@ -96,6 +101,37 @@ def assert_conflict_free(obstacles: np.ndarray, positions: np.ndarray, actions: 
             assert tuple(nxt[j]) != tuple(positions[i]), "swap conflict"
 
 
+def assert_commit_order_property(positions: np.ndarray, actions: np.ndarray, order: np.ndarray):
+    """What a decoder running in commit order relies on: taking the agents in ``order``, each
+    agent's action moves into no cell an earlier agent claimed as its next cell, never swaps
+    with an earlier agent, and an agent whose current cell an earlier agent claimed does not
+    stay."""
+    n = len(positions)
+    assert sorted(order.tolist()) == list(range(n)), "commit order is not a permutation"
+    nxt = next_positions(positions, actions)
+    claimed: dict = {}  # next cell -> the earlier agent that claimed it
+    for i in order.tolist():
+        here, there = tuple(positions[i]), tuple(nxt[i])
+        assert there not in claimed, f"agent {i} moves into a cell claimed by agent {claimed.get(there)}"
+        for j in claimed.values():
+            assert not (tuple(positions[j]) == there and tuple(nxt[j]) == here), f"agent {i} swaps with {j}"
+        if here in claimed:
+            assert actions[i] != NOOP, f"agent {i} stays on a cell claimed by agent {claimed[here]}"
+        claimed[there] = i
+
+
+def _both_plans(tiebreak: str):
+    """``(params, state, expert) -> (plan's actions, plan_with_order's actions, commit order)``:
+    both entry points in one program, so a test pays one compile for the two."""
+
+    def both(params, state, expert):
+        actions, _ = pibt.plan(params, state, expert, tiebreak=tiebreak)
+        ordered, commit, _ = pibt.plan_with_order(params, state, expert, tiebreak=tiebreak)
+        return actions, ordered, commit
+
+    return both
+
+
 # ---------------------------------------------------------------------- reference equality
 @functools.lru_cache(maxsize=None)
 def _hypothesis_envs():
@@ -111,46 +147,95 @@ def _hypothesis_envs():
 
 
 @functools.lru_cache(maxsize=None)
-def _batched_plan():
-    return jax.jit(jax.vmap(pibt.plan))
+def _batched_plan(tiebreak: str):
+    """Both plans, the shortest-path actions and the first agent in priority order, vmapped."""
+    both = _both_plans(tiebreak)
+
+    def planned(params, state, expert):
+        top = pibt.priority_order(params, state, expert)[0]
+        return (*both(params, state, expert), shortest_path_action(params, state.positions, state.goals), top)
+
+    return jax.jit(jax.vmap(planned))
 
 
-@settings(max_examples=25, deadline=None)
+@pytest.mark.parametrize("tiebreak", pibt.TIEBREAKS)
+@settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.sampled_from([1, 6, 17]))
-def test_matches_reference_on_random_states(seed, n):
+def test_matches_reference_on_random_states(tiebreak, seed, n):
     rng = np.random.default_rng(seed)
     envs = _hypothesis_envs()
     states = [random_state(env, rng, n, task) for env, task in envs]
     experts = [pibt.init(jax.random.key(int(rng.integers(2**31))), n) for _ in envs]
     params = stack_params([planner_params(env.params) for env, _ in envs])
     batch = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)
-    actions, _ = jax.device_get(_batched_plan()(params, batch(states), batch(experts)))
+    actions, ordered, commit, sps, tops = jax.device_get(_batched_plan(tiebreak)(params, batch(states), batch(experts)))
     for k, (env, _) in enumerate(envs):
-        ref = plan_reference(env.params, jax.device_get(states[k]), jax.device_get(experts[k]))
-        np.testing.assert_array_equal(actions[k], ref, err_msg=f"setting {k} ({env.grid_map.name})")
-        assert_conflict_free(np.asarray(env.params.obstacles), np.asarray(states[k].positions), actions[k])
+        state, expert = jax.device_get(states[k]), jax.device_get(experts[k])
+        ref, ref_order = plan_with_order_reference(env.params, state, expert, tiebreak)
+        msg = f"setting {k} ({env.grid_map.name}), tiebreak {tiebreak}"
+        np.testing.assert_array_equal(actions[k], ref, err_msg=msg)
+        np.testing.assert_array_equal(ordered[k], ref, err_msg=msg)
+        np.testing.assert_array_equal(commit[k], ref_order, err_msg=msg)
+        positions = np.asarray(state.positions)
+        assert_conflict_free(np.asarray(env.params.obstacles), positions, actions[k])
+        assert_commit_order_property(positions, actions[k], commit[k])
+        if tiebreak == "path":
+            # The first agent in priority order meets no reservation: if its shortest-path cell
+            # is empty now it takes the observation's shortest-path move.
+            top, sp = int(tops[k]), sps[k]
+            target = tuple(next_positions(positions, sp)[top])
+            if target not in {tuple(p) for p in positions} or sp[top] == NOOP:
+                assert actions[k][top] == sp[top], msg
 
 
+@dataclasses.dataclass(frozen=True)
+class OrderedPIBT(PIBTPolicy):
+    """PIBT with a chosen tie-break that also hands ``plan_with_order``'s actions and commit order
+    to ``emit`` (as extras); its actions are ``plan``'s."""
+
+    tiebreak: str = "path"
+
+    def act(self, params, env_params, env_states, obs, state, keys, params_axis=None):
+        both = jax.vmap(_both_plans(self.tiebreak), in_axes=(params_axis, 0, 0))
+        actions, ordered, commit = both(env_params, env_states, state)
+        return actions, state, {"ordered": ordered, "commit": commit}
+
+
+@pytest.mark.parametrize("tiebreak", pibt.TIEBREAKS)
 @pytest.mark.parametrize("task,n", [("mapd", 14), ("lmapf", 14), ("mapf", 10)])
-def test_matches_reference_over_whole_episodes(task, n):
-    """At every state of a JAX expert episode the reference chooses the same joint action, so
-    the reference driving the same env (same keys) walks the identical trajectory."""
+def test_matches_reference_over_whole_episodes(task, n, tiebreak):
+    """At every state of a JAX expert episode the reference chooses the same joint action and
+    commit order, so the reference driving the same env (same keys) walks the identical
+    trajectory."""
     steps = 40
     grid = corridor_map() if task == "mapf" else load_map("warehouse_tiny")
     cfg = EnvConfig(num_agents=n, max_steps=steps, task=task, order_rate=0.25 if task == "mapd" else 0.0, initial_orders=4)
     env = Environment(grid, cfg)
-    run = baseline_rollout(env, steps, record=True, sample_every=1)
-    out = jax.device_get(run(env.params, jax.random.split(jax.random.key(7), 1)))
-    ref = ReferencePIBT.from_params(env.params)
+    policy = OrderedPIBT(n, tiebreak=tiebreak)
+    emit = lambda s: dict(state=s.state, expert=s.policy_state, actions=s.actions, blocked=jnp.sum(s.info.blocked),
+                          extras=s.extras)
+
+    @jax.jit
+    def run(keys):
+        start, run_key = reset_episodes(env, policy, keys, env.params)
+        return make_rollout(env, policy, steps, emit=emit)(None, env.params, None, start, run_key)
+
+    final, out = jax.device_get(run(jax.random.split(jax.random.key(7), 1)))
+    ref = ReferencePIBT.from_params(env.params, tiebreak)
     at = lambda tree, t: jax.tree.map(lambda x: x[t, 0], tree)
     for t in range(steps):
-        actions = ref.plan(at(out.samples, t), at(out.expert_samples, t))
-        np.testing.assert_array_equal(actions, out.actions[t, 0], err_msg=f"step {t}")
-    np.testing.assert_array_equal(out.samples.positions[1:, 0], out.positions[1:-1, 0])
-    assert out.blocked[0] == 0
-    assert int(out.final.goals_reached.sum()) > 0  # the expert makes progress
+        state = at(out["state"], t)
+        actions, order = ref.plan_with_order(state, at(out["expert"], t))
+        np.testing.assert_array_equal(actions, out["actions"][t, 0], err_msg=f"step {t}")
+        np.testing.assert_array_equal(out["extras"]["ordered"][t, 0], actions, err_msg=f"step {t}")
+        np.testing.assert_array_equal(out["extras"]["commit"][t, 0], order, err_msg=f"step {t}")
+        assert_commit_order_property(np.asarray(state.positions), actions, order)
+    positions, actions = out["state"].positions[:, 0], out["actions"][:, 0]
+    np.testing.assert_array_equal(positions[1:], next_positions(positions[:-1], actions[:-1]))  # nothing blocked
+    assert out["blocked"].sum() == 0
+    assert int(final.env.goals_reached.sum()) > 0  # the expert makes progress
     if task == "mapd":
-        assert (out.samples.phases[:, 0] == IDLE).any()  # idle agents occurred (slow order stream)
+        assert (out["state"].phases[:, 0] == IDLE).any()  # idle agents occurred (slow order stream)
 
 
 # ---------------------------------------------------------------------- conflict-free rollouts
@@ -241,21 +326,99 @@ def test_init_draws_a_permutation():
     assert pibt.step_cap(1) == 2**29 - 1 and pibt.step_cap(512) == 2**20 - 1
 
 
-def test_candidate_order_distance_then_rotation():
+def _open_room_state(t: int):
     # Open 3x3 room, agent in the middle, goal at the top-left corner: UP and LEFT are both one
-    # step closer; the rotation (i + t) mod 4 decides which comes first.
+    # step closer, RIGHT and DOWN one step farther.
     grid = make_map(np.zeros((3, 3), bool), name="open")
     inst = Instance(starts=np.array([[1, 1]]), goals=[np.array([[0, 0]])], name="open")
     env = Environment(grid, EnvConfig(num_agents=1, task="lmapf"), instance=inst)
-    state = env.reset(jax.random.key(0))
-    firsts = []
+    return env, env.reset(jax.random.key(0)).replace(time=jnp.int32(t))
+
+
+def test_candidate_order_distance_then_rotation():
+    firsts, farther = [], []
     for t in range(4):
-        order, valid = pibt.candidates(env.params, state.replace(time=jnp.int32(t)))
+        env, state = _open_room_state(t)
+        order, valid = pibt.candidates(env.params, state, tiebreak="rotation")
         assert bool(valid.all())
         order = order[0].tolist()
         assert set(order[:2]) == {LEFT, UP} and order[2] == NOOP and set(order[3:]) == {RIGHT, DOWN}
         firsts.append(order[0])
+        farther.append(order[3])
     assert firsts == [LEFT, UP, UP, LEFT]  # rank (a - 1 - t) mod 4 over LEFT 1, RIGHT 2, UP 3, DOWN 4
+    assert farther == [RIGHT, RIGHT, DOWN, DOWN]
+
+
+def test_candidate_order_path_tiebreak_closer_moves_in_action_order():
+    # Under "path" the closer moves come in action order (LEFT before UP) whatever the time; the
+    # farther class keeps the rotation (the same order as under "rotation").
+    for t in range(4):
+        env, state = _open_room_state(t)
+        order, valid = pibt.candidates(env.params, state)  # the default is "path"
+        rotation, _ = pibt.candidates(env.params, state, tiebreak="rotation")
+        assert bool(valid.all())
+        assert order[0].tolist()[:3] == [LEFT, UP, NOOP]
+        assert order[0].tolist()[3:] == rotation[0].tolist()[3:]
+        keys = pibt.candidate_keys(env.params, state)
+        assert int(keys.max()) < pibt.INVALID_KEY and len(set(keys[0].tolist())) == 5
+        actions, _ = pibt.plan(env.params, state, pibt.init(jax.random.key(0), 1))
+        assert actions.tolist() == [LEFT]
+
+
+def test_unobstructed_agent_moves_as_the_observations_shortest_path():
+    """A lone agent, at every free cell of three maps (padded to one shape: one compile) with
+    random goals: under "path" PIBT's action is exactly ``env.paths.shortest_path_action``; under
+    "rotation" it is not always."""
+    cells = 96  # every map's free cells, cycled up to one batch size
+
+    @jax.jit
+    def actions_and_path(params, states, experts):
+        plan = lambda tiebreak: jax.vmap(functools.partial(pibt.plan, tiebreak=tiebreak), in_axes=(None, 0, 0))
+        sp = jax.vmap(shortest_path_action, in_axes=(None, 0, 0))(params, states.positions, states.goals)
+        return plan("path")(params, states, experts)[0], plan("rotation")(params, states, experts)[0], sp
+
+    rng = np.random.default_rng(4)
+    differs = 0
+    for env, task in _hypothesis_envs():
+        if task != "lmapf":
+            continue
+        free = np.argwhere(largest_component_mask(env.grid_map.free)).astype(np.int32)
+        assert len(free) <= cells
+        free = np.resize(free, (cells, 2))
+        base = env.reset(jax.random.key(0))
+        goals = rng.integers(0, env.params.goal_cells.shape[0], cells).astype(np.int32)
+        states = jax.vmap(lambda p, g, t: base.replace(positions=p[None], goals=g[None], time=t))(
+            jnp.asarray(free), jnp.asarray(goals), jnp.asarray(rng.integers(0, 100, cells), jnp.int32))
+        experts = jax.vmap(pibt.init, in_axes=(0, None))(jax.random.split(jax.random.key(1), cells), 1)
+        path, rotation, sp = jax.device_get(actions_and_path(planner_params(env.params), states, experts))
+        np.testing.assert_array_equal(path, sp, err_msg=env.grid_map.name)
+        differs += int((rotation != sp).sum())
+    assert differs > 0
+
+
+def test_commit_order_known_answers():
+    expert = pibt.init(jax.random.key(0), 2)
+    plan = jax.jit(pibt.plan_with_order)
+    # A successful push: the pusher's final write (its take) comes before the pushed agent's.
+    env = line_env(2, [[0, 1], [0, 2]], goals=[[[0, 5]], [[0, 2]]])
+    state = env.reset(jax.random.key(0)).replace(steps_since_goal=jnp.array([9, 0]))
+    actions, order, _ = plan(env.params, state, expert)
+    assert actions.tolist() == [RIGHT, RIGHT] and order.tolist() == [0, 1]
+    # A failed push: the cornered agent re-reserves its cell first, then its caller takes its
+    # next candidate (staying), so the caller's final write is the later one.
+    env = line_env(2, [[0, 1], [0, 0]], goals=[[[0, 0]], [[0, 0]]], width=3)
+    state = env.reset(jax.random.key(0)).replace(steps_since_goal=jnp.array([9, 0]))
+    actions, order, _ = plan(env.params, state, expert)
+    assert actions.tolist() == [NOOP, NOOP] and order.tolist() == [1, 0]
+
+
+def test_unknown_tiebreak_is_refused():
+    env, state = _open_room_state(0)
+    for fn in (pibt.plan, pibt.plan_with_order):
+        with pytest.raises(ValueError, match="tiebreak"):
+            fn(env.params, state, pibt.init(jax.random.key(0), 1), tiebreak="random")
+    with pytest.raises(ValueError, match="tiebreak"):
+        pibt.candidates(env.params, state, tiebreak="lowest")
 
 
 def test_priority_inheritance_pushes_a_lower_agent_along_a_corridor():
@@ -285,8 +448,9 @@ def test_idle_agents_stay_unless_pushed_and_step_off_task_cells():
     drop = int(env.params.cell_goal[0, 0])
     state = state.replace(phases=jnp.array([DROPPING, IDLE, IDLE]), goals=jnp.array([drop, -1, -1]),
                           orders=jnp.array([0, -1, -1]))
-    actions, _ = jax.jit(pibt.plan)(env.params, state, pibt.init(jax.random.key(0), 3))
+    actions, order, _ = jax.jit(pibt.plan_with_order)(env.params, state, pibt.init(jax.random.key(0), 3))
     a = actions.tolist()
+    assert order.tolist() == [0, 1, 2]  # the carrier, the idle agent it pushed, then the other
     assert a[0] == LEFT  # carrying an order: goes
     # Pushed off (0, 1): staying is taken, (0, 2) would be a swap, (0, 0) is agent 0's goal, so
     # it steps down onto (1, 1) (a pickup, but nobody's goal).
@@ -300,14 +464,18 @@ def test_batched_plan_equals_reference_and_nested_vmap_equals_flat():
     rng = np.random.default_rng(0)
     states = [random_state(env, rng, 12, "mapd") for _ in range(6)]
     experts = [pibt.init(jax.random.key(i), 12) for i in range(6)]
-    each = np.stack([plan_reference(env.params, jax.device_get(s), jax.device_get(e)) for s, e in zip(states, experts)])
+    refs = [plan_with_order_reference(env.params, jax.device_get(s), jax.device_get(e)) for s, e in zip(states, experts)]
+    each, each_order = np.stack([a for a, _ in refs]), np.stack([o for _, o in refs])
     batch = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)
-    flat = jax.jit(jax.vmap(pibt.plan, in_axes=(None, 0, 0)))(env.params, batch(states), batch(experts))[0]
-    np.testing.assert_array_equal(np.asarray(flat), each)
+    both = _both_plans("path")
+    flat = jax.jit(jax.vmap(both, in_axes=(None, 0, 0)))(env.params, batch(states), batch(experts))
+    for x, want in zip(flat, (each, each, each_order)):
+        np.testing.assert_array_equal(np.asarray(x), want)
     nest = lambda xs: jax.tree.map(lambda x: x.reshape(2, 3, *x.shape[1:]), batch(xs))
-    nested = jax.jit(jax.vmap(jax.vmap(pibt.plan, in_axes=(None, 0, 0)), in_axes=(None, 0, 0)))(
-        env.params, nest(states), nest(experts))[0]
-    np.testing.assert_array_equal(np.asarray(nested).reshape(6, 12), each)
+    nested = jax.jit(jax.vmap(jax.vmap(both, in_axes=(None, 0, 0)), in_axes=(None, 0, 0)))(
+        env.params, nest(states), nest(experts))
+    for x, want in zip(nested, (each, each, each_order)):
+        np.testing.assert_array_equal(np.asarray(x).reshape(6, 12), want)
 
 
 def test_plan_compiles_once_per_shape():
@@ -316,7 +484,7 @@ def test_plan_compiles_once_per_shape():
     @jax.jit
     @chex.assert_max_traces(n=1)
     def plan(params, state, expert):
-        return pibt.plan(params, state, expert)
+        return pibt.plan(params, state, expert), pibt.plan_with_order(params, state, expert)
 
     rng = np.random.default_rng(5)
     for i in range(3):
@@ -330,14 +498,19 @@ def test_plan_needs_distance_tables():
 
 
 def test_unpacked_cell_grid_gives_the_same_actions(monkeypatch):
-    """Above 32766 agents the search keeps occupants and reservations in separate arrays; force
-    that path on a small instance and compare."""
+    """Above 32766 agents the search keeps occupants and reservations in separate arrays, and
+    above 16384 the commit order is an argsort; force both paths on a small instance and compare
+    with the reference (actions and commit order)."""
     env = Environment(corridor_map(), EnvConfig(num_agents=20, task="mapd"))
     rng = np.random.default_rng(9)
     states = [random_state(env, rng, 20, "mapd") for _ in range(3)]
     expert = pibt.init(jax.random.key(1), 20)
-    packed = [np.asarray(jax.jit(pibt.plan)(env.params, s, expert)[0]) for s in states]
     monkeypatch.setattr(pibt, "_PACK_LIMIT", 0)
-    plan = jax.jit(lambda p, s, e: pibt.plan(p, s, e))  # a fresh trace sees the patched limit
-    for s, a in zip(states, packed):
-        np.testing.assert_array_equal(np.asarray(plan(env.params, s, expert)[0]), a)
+    monkeypatch.setattr(pibt, "_ORDER_PACK_LIMIT", 0)
+    plan = jax.jit(_both_plans("path"))  # a fresh trace sees the patched limit
+    for s in states:
+        actions, ordered, commit = jax.device_get(plan(env.params, s, expert))
+        ref, ref_order = plan_with_order_reference(env.params, jax.device_get(s), jax.device_get(expert))
+        np.testing.assert_array_equal(actions, ref)
+        np.testing.assert_array_equal(ordered, ref)
+        np.testing.assert_array_equal(commit, ref_order)

@@ -123,7 +123,7 @@ def test_checkpoint_of_another_shape_and_corrupt_files(tmp_path, trainer):
     out = str(tmp_path / "run")
     train(smoke(), out, trainer, stop_after=1)
     config, params = load_policy(out)
-    assert config.model == "tiny"
+    assert config.model.preset == "tiny"
     template = trainer.init(jax.random.PRNGKey(0))
     # A model of another width: one parameter of a different shape is enough to be refused.
     leaves, treedef = jax.tree_util.tree_flatten(template)
@@ -154,7 +154,11 @@ def test_policy_and_expert_are_evaluated_on_the_same_instances(tmp_path, trainer
     report = compare_with_expert(config, params, steps=12, episodes=2, seed=3)
     assert set(report) >= {"greedy", "sampled", "expert", "fraction_of_expert", "instances"}
     for policy in ("greedy", "sampled", "expert"):
-        assert {"throughput", "deliveries_per_step", "collisions", "ms_per_step"} <= set(report[policy])
+        assert {"throughput", "deliveries_per_step", "collisions", "blocked_per_agent_step",
+                "ms_per_step"} <= set(report[policy])
+        r = report[policy]
+        agents, steps = report["instances"]["agents"], report["instances"]["steps"]
+        assert r["blocked_per_agent_step"] == pytest.approx(r["collisions"] / (agents * steps))
     assert report["expert"]["collisions"] == 0  # PIBT is conflict-free by construction
     assert report["expert"]["throughput"] > 0
     assert report["fraction_of_expert"] == pytest.approx(report["greedy"]["throughput"] / report["expert"]["throughput"])
@@ -207,9 +211,9 @@ def test_training_flops_agree_with_xla_cost_analysis():
     grad = jax.value_and_grad(trainer.loss, has_aux=True)
     cost = jax.jit(grad).lower(runner.params, batch, 1.0).compile().cost_analysis()
     xla = (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"] / (b * n)
-    ours = training_flops_per_agent_step(make_config(config.model, fov=config.env.fov), n, 1, epochs=1)
+    ours = training_flops_per_agent_step(config.model.model_config(config.env.fov), n, 1, epochs=1)
     assert 0.6 <= xla / ours.update <= 1.5, (xla, ours.update)
-    twice = training_flops_per_agent_step(make_config(config.model, fov=config.env.fov), n, 1, epochs=2)
+    twice = training_flops_per_agent_step(config.model.model_config(config.env.fov), n, 1, epochs=2)
     assert twice.update == 2 * ours.update and twice.rollout == ours.rollout
 
 

@@ -137,6 +137,7 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
         "throughput": float(np.mean(np.asarray(metrics["goals_reached"]) / steps_done)),
         "deliveries_per_step": float(np.mean(np.asarray(metrics["deliveries"]) / steps_done)),
         "collisions": float(np.mean(metrics["collisions"])),
+        "blocked_per_agent_step": float(np.mean(np.asarray(metrics["collisions"]) / (steps_done * agents))),
         "ms_per_step": 1000.0 * seconds / (steps * episodes),
         "compile_s": compile_s,
     }
@@ -166,7 +167,8 @@ def _run_checkpoint(args: argparse.Namespace) -> int:
     for name in ("greedy", "sampled", "expert"):
         r = report[name]
         print(f"{name:8s} throughput {r['throughput']:.4f} goals/step | deliveries {r['deliveries_per_step']:.4f}/step | "
-              f"collisions {r['collisions']:g} | {r['ms_per_step']:.3f} ms/step")
+              f"collisions {r['collisions']:g} ({r['blocked_per_agent_step']:.4f} per agent-step) | "
+              f"{r['ms_per_step']:.3f} ms/step")
     print(f"greedy / expert throughput: {report['fraction_of_expert']:.3f}")
     return 0
 

@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
 
     def banner():  # printed once every check has passed: a refusal stays one line on stderr
         print(f"separ train: {config.iterations} iterations of {config.num_envs} envs x {config.rollout_steps} steps, "
-              f"{config.env.num_agents} agents on {config.env.map} ({config.env.task}), model {config.model} -> {out}",
+              f"{config.env.num_agents} agents on {config.env.map} ({config.env.task}), model {config.model.preset} -> {out}",
               file=sys.stderr)
 
     try:

@@ -9,6 +9,7 @@ Modules, one job each:
   decoder           MAT decoder blocks, parallel and one-position forms
   network           the flax module holding all parameters
   decoding          cached ``lax.scan`` decoding, teacher-forced pass, full-recompute baseline
+  geometry          the grid side of decoding: bound predecessor features, the decoding shield
   order             decoding orders and position <-> agent layout maps
   types             named containers (:class:`ActOutput`, :class:`EvalOutput`, ...)
   flops             parameter counts and analytic FLOPs per agent-step

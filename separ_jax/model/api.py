@@ -33,6 +33,7 @@ from jax import lax
 
 from separ_jax.model.config import ModelConfig
 from separ_jax.model.decoding import decode_cached, decode_full_recompute, decode_teacher_forced
+from separ_jax.model.geometry import Geometry
 from separ_jax.model.network import SeparNetwork
 from separ_jax.model.order import index_order
 from separ_jax.model.types import (
@@ -130,7 +131,8 @@ class SeparModel:
     # ------------------------------------------------------------------------ full steps
     def act(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
             agent_mask: jax.Array | None = None, order: jax.Array | None = None,
-            key: jax.Array | None = None, greedy: bool = False) -> ActOutput:
+            key: jax.Array | None = None, greedy: bool = False,
+            geometry: Geometry | None = None) -> ActOutput:
         """Choose a joint action: encode, then cached autoregressive decoding in ``order``.
 
         Args:
@@ -138,6 +140,8 @@ class SeparModel:
           reset: ``[B, N]`` bool. agent_mask: ``[B, N]`` bool (None = all real).
           order: ``[B, N]`` int32 permutation (None = index order).
           key: PRNG key (required unless ``greedy``). greedy: static Python bool.
+          geometry: :class:`~separ_jax.model.geometry.Geometry` (``positions [B, N, 2]``, the
+            map), required when the config has ``bind`` or ``shield``.
         Returns:
           :class:`ActOutput` (agent layout).
         """
@@ -146,13 +150,14 @@ class SeparModel:
         agent_mask = self._mask(agent_mask, obs)
         order = self._order(order, obs)
         enc = self.encode(params, obs, carry, reset, agent_mask)
-        dec = decode_cached(self.network, params, enc.obs_rep, agent_mask, order, key, greedy)
+        dec = decode_cached(self.network, params, enc.obs_rep, agent_mask, order, key, greedy,
+                            geometry)
         return ActOutput(actions=dec.actions, log_probs=dec.log_probs, entropy=dec.entropy,
                          values=enc.values, carry=enc.carry)
 
     def evaluate(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
-                 agent_mask: jax.Array | None, order: jax.Array | None, actions: jax.Array
-                 ) -> EvalOutput:
+                 agent_mask: jax.Array | None, order: jax.Array | None, actions: jax.Array,
+                 geometry: Geometry | None = None) -> EvalOutput:
         """Teacher-forced pass: log-probs, entropies and values of given actions in a given order.
 
         Args as :meth:`act`, plus ``actions [B, N]`` int32 (agent layout) decoded in ``order``.
@@ -162,27 +167,32 @@ class SeparModel:
         agent_mask = self._mask(agent_mask, obs)
         order = self._order(order, obs)
         enc = self.encode(params, obs, carry, reset, agent_mask)
-        dec = decode_teacher_forced(self.network, params, enc.obs_rep, agent_mask, order, actions)
+        dec = decode_teacher_forced(self.network, params, enc.obs_rep, agent_mask, order, actions,
+                                    geometry)
         return EvalOutput(log_probs=dec.log_probs, entropy=dec.entropy, values=enc.values,
                           logits=dec.logits, carry=enc.carry)
 
     def evaluate_sequence(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
                           agent_mask: jax.Array | None, order: jax.Array | None,
-                          actions: jax.Array) -> EvalOutput:
+                          actions: jax.Array, geometry: Geometry | None = None) -> EvalOutput:
         """:meth:`evaluate` over a trajectory, replaying the LSTM from the stored start carry.
 
         Args:
           obs: ``[T, B, N, 13, m, m]``; carry: ``[B, N, L]`` carry before step 0;
           reset: ``[T, B, N]``; agent_mask: ``[T, B, N]``, ``[B, N]`` or None;
-          order: ``[T, B, N]`` or None; actions: ``[T, B, N]``.
+          order: ``[T, B, N]`` or None; actions: ``[T, B, N]``;
+          geometry: positions ``[T, B, N, 2]`` and the map ``[H, W]`` or ``[B, H, W]``
+            (``bind`` / ``shield``).
         Returns:
           :class:`EvalOutput` with ``[T, B, N(, A)]`` fields and the carry after step T-1.
         """
-        return self.evaluate_sequence_many(params, obs, carry, reset, agent_mask, order, (actions,))[0]
+        return self.evaluate_sequence_many(params, obs, carry, reset, agent_mask, order, (actions,),
+                                           geometry)[0]
 
     def evaluate_sequence_many(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
                                agent_mask: jax.Array | None, order: jax.Array | None,
-                               action_sets: tuple) -> tuple[EvalOutput, ...]:
+                               action_sets: tuple, geometry: Geometry | None = None
+                               ) -> tuple[EvalOutput, ...]:
         """:meth:`evaluate_sequence` for several joint actions of the same trajectory at once.
 
         The feature extractor and the encoder run once; the teacher-forced decoder runs once per
@@ -199,30 +209,41 @@ class SeparModel:
         mask_f = flat(mask)
         rep, values = self.network.apply(params, flat(f.z), mask_f, method=SeparNetwork.encode)
         unflat = lambda x: x.reshape((t, b, *x.shape[1:]))
+        geo_f = None
+        if geometry is not None:
+            obstacles = geometry.obstacles
+            if obstacles.ndim == 3:  # one map per environment: the same for every step
+                obstacles = flat(jnp.broadcast_to(obstacles, (t, *obstacles.shape)))
+            geo_f = Geometry(positions=flat(geometry.positions), obstacles=obstacles)
         outs = []
         for actions in action_sets:  # a static handful of action sets, not agents
-            dec = decode_teacher_forced(self.network, params, rep, mask_f, order, flat(actions))
+            dec = decode_teacher_forced(self.network, params, rep, mask_f, order, flat(actions),
+                                        geo_f)
             outs.append(EvalOutput(log_probs=unflat(dec.log_probs), entropy=unflat(dec.entropy),
                                    values=unflat(values), logits=unflat(dec.logits), carry=f.carry))
         return tuple(outs)
 
     # ------------------------------------------------------------------- decoder only
     def decode(self, params, obs_rep: jax.Array, agent_mask: jax.Array, order: jax.Array,
-               key: jax.Array | None, greedy: bool = False) -> DecodeOutput:
+               key: jax.Array | None, greedy: bool = False, geometry: Geometry | None = None
+               ) -> DecodeOutput:
         """Cached autoregressive decoding from ô ``[B, N, d]`` (see :func:`decode_cached`)."""
-        return decode_cached(self.network, params, obs_rep, agent_mask, order, key, greedy)
+        return decode_cached(self.network, params, obs_rep, agent_mask, order, key, greedy,
+                             geometry)
 
     def decode_teacher_forced(self, params, obs_rep: jax.Array, agent_mask: jax.Array,
-                              order: jax.Array, actions: jax.Array) -> DecodeOutput:
+                              order: jax.Array, actions: jax.Array,
+                              geometry: Geometry | None = None) -> DecodeOutput:
         """Teacher-forced decoder pass from ô (see :func:`decode_teacher_forced`)."""
-        return decode_teacher_forced(self.network, params, obs_rep, agent_mask, order, actions)
+        return decode_teacher_forced(self.network, params, obs_rep, agent_mask, order, actions,
+                                     geometry)
 
     def decode_full_recompute(self, params, obs_rep: jax.Array, agent_mask: jax.Array,
-                              order: jax.Array, key: jax.Array | None, greedy: bool = False
-                              ) -> DecodeOutput:
+                              order: jax.Array, key: jax.Array | None, greedy: bool = False,
+                              geometry: Geometry | None = None) -> DecodeOutput:
         """BASELINE full-recompute decoding (benchmarks only; see :func:`decode_full_recompute`)."""
         return decode_full_recompute(self.network, params, obs_rep, agent_mask, order, key,
-                                     greedy)
+                                     greedy, geometry)
 
     # ---------------------------------------------------------------------------- helpers
     @staticmethod

@@ -52,6 +52,14 @@ class ModelConfig:
       n_decoder_blocks: (causal self-attention + cross-attention) blocks in the MAT decoder.
       policy_head_gain: orthogonal-init gain of the last policy layer (small: near-uniform start).
       decode_unroll: ``lax.scan`` unroll factor of the autoregressive decoder (speed knob only).
+      bind: bound predecessor tokens (SPEC §5, :mod:`separ_jax.model.geometry`): a decided
+        agent's token also carries a projection of its ô, and the deciding agent sees its
+        predecessors' claimed cells and actions in a window around it. Needs the agents' grid
+        positions. False = the plain MAT decoder of the paper.
+      bind_window: radius w of that window (``(2w+1)^2`` cells).
+      shield: the decoding shield (SPEC §5): moves into obstacles, into cells claimed by
+        predecessors and swaps with predecessors are masked in decoding and in the
+        teacher-forced pass alike. Needs the agents' grid positions.
     """
 
     fov: int = 11
@@ -66,9 +74,17 @@ class ModelConfig:
     n_decoder_blocks: int = 1
     policy_head_gain: float = 0.01
     decode_unroll: int = 1
+    bind: bool = False
+    bind_window: int = 2
+    shield: bool = False
 
     def __post_init__(self):
         validate_config(self)
+
+    @property
+    def uses_geometry(self) -> bool:
+        """Whether decoding reads the agents' grid positions (``bind`` or ``shield``)."""
+        return self.bind or self.shield
 
     @property
     def head_dim(self) -> int:
@@ -98,6 +114,11 @@ def validate_config(cfg: ModelConfig) -> None:
         value = getattr(cfg, name)
         if not isinstance(value, int) or value < 1:
             raise InputError(f"model {name}={value!r}: must be a positive integer")
+    for name in ("bind", "shield"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise InputError(f"model {name}={getattr(cfg, name)!r}: must be true or false")
+    if not isinstance(cfg.bind_window, int) or isinstance(cfg.bind_window, bool) or not 0 <= cfg.bind_window <= 8:
+        raise InputError(f"model bind_window={cfg.bind_window!r}: must be an integer in 0..8")
     if (len(cfg.conv_channels) != 2
             or not all(isinstance(c, int) and c > 0 for c in cfg.conv_channels)):
         raise InputError(

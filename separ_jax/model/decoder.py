@@ -19,6 +19,15 @@ Inputs are in *position* layout (position k = the k-th agent of the decoding ord
   actions. Both attentions are therefore causal, and both get a key/value cache.
 * head ``Dense -> GELU -> LN -> Dense(A)`` with a small orthogonal gain gives the logits.
 
+With ``config.bind`` (bound predecessor tokens, :mod:`separ_jax.model.geometry`) two inputs are
+added, and the plain MAT path above is unchanged otherwise:
+
+* the token of position k also carries *who* took the previous action:
+  ``LN(GELU(Dense(onehot) + Dense_id(ô_j)))`` with j the previous real position (ô 0 for the
+  start token), so the token table becomes a table of pre-activations;
+* before the head, ``x += MLP(window features)``: the cells around the deciding agent that its
+  predecessors claimed and the actions of the predecessors standing there.
+
 :meth:`Decoder.parallel` runs all positions at once under the causal mask (training,
 teacher forcing); :meth:`Decoder.step` runs one position against the caches (acting).
 """
@@ -124,35 +133,60 @@ class Decoder(nn.Module):
         self.ln = nn.LayerNorm()
         self.blocks = [DecodeBlock(cfg) for _ in range(cfg.n_decoder_blocks)]
         self.head = Head(cfg.d_model, cfg.num_actions, cfg.policy_head_gain)
+        if cfg.bind:
+            self.identity = dense(cfg.d_model, RELU_GAIN, use_bias=False)
+            self.geometry_mlp = ResidualMLP(cfg.d_model)
 
     def token_table(self) -> jax.Array:
-        """``[A+1, d]`` block-0 input for each token id (0 = start, a+1 = previous action a)."""
+        """``[A+1, d]`` per token id (0 = start, a+1 = previous action a): the block-0 input
+        (plain MAT), or its pre-activation before the identity term is added (``bind``)."""
         onehot = jnp.eye(self.config.num_actions + 1, dtype=jnp.float32)
+        if self.config.bind:
+            return self.action_embed(onehot)
         return self.ln(nn.gelu(self.action_embed(onehot)))
+
+    def token_inputs(self, table: jax.Array, tokens: jax.Array, prev_rep: jax.Array | None
+                     ) -> jax.Array:
+        """Block-0 inputs ``[..., d]`` of token ids ``[...]``; ``prev_rep [..., d]`` is ô of the
+        position that took the token's action (zeros for the start token; ``bind`` only)."""
+        if not self.config.bind:
+            return table[tokens]
+        return self.ln(nn.gelu(table[tokens] + self.identity(prev_rep)))
+
+    def _head(self, x: jax.Array, geo: jax.Array | None) -> jax.Array:
+        if self.config.bind:
+            x = x + self.geometry_mlp(geo)
+        return self.head(x)
 
     def cross_queries(self, rep_pos: jax.Array) -> tuple[jax.Array, ...]:
         """``ô [B, N, d]`` (position layout) -> per block attn2 queries ``[B, N, H, dh]``."""
         return tuple(block.cross_query(rep_pos) for block in self.blocks)
 
-    def parallel(self, tokens: jax.Array, rep_pos: jax.Array, real_pos: jax.Array) -> jax.Array:
+    def parallel(self, tokens: jax.Array, rep_pos: jax.Array, real_pos: jax.Array,
+                 prev_rep: jax.Array | None = None, geo: jax.Array | None = None) -> jax.Array:
         """Teacher-forced pass over all positions.
 
         Args:
           tokens: ``[B, N]`` int32 token ids (0 start, a+1 previous real position's action a).
           rep_pos: ``[B, N, d]`` ô in position layout.
           real_pos: ``[B, N]`` bool, False for padded positions (masked out as keys).
+          prev_rep: ``[B, N, d]`` ô of the position each token's action belongs to (``bind``).
+          geo: ``[B, N, F]`` window features of each position (``bind``; see
+            :func:`separ_jax.model.geometry.parallel_claims`).
         Returns:
-          ``[B, N, A]`` logits in position layout; row k depends only on tokens ``<= k``.
+          ``[B, N, A]`` logits in position layout; row k depends only on positions ``< k``'s
+          decisions and on its own ô.
         """
-        x = self.token_table()[tokens]
+        x = self.token_inputs(self.token_table(), tokens, prev_rep)
         mask = causal_mask(real_pos)
         for block, q in zip(self.blocks, self.cross_queries(rep_pos)):
             x = block.parallel(x, rep_pos, q, mask)
-        return self.head(x)
+        return self._head(x, geo)
 
     def step(self, table: jax.Array, token: jax.Array, rep: jax.Array,
              q_cross: tuple[jax.Array, ...], caches: tuple[BlockCache, ...], pos: jax.Array,
-             mask: jax.Array) -> tuple[jax.Array, tuple[BlockCache, ...]]:
+             mask: jax.Array, prev_rep: jax.Array | None = None, geo: jax.Array | None = None
+             ) -> tuple[jax.Array, tuple[BlockCache, ...]]:
         """One decoding position against the caches.
 
         Args:
@@ -163,12 +197,14 @@ class Decoder(nn.Module):
           caches: per block :class:`BlockCache`.
           pos: scalar int32.
           mask: ``[B, N]`` readable slots (:func:`step_mask`).
+          prev_rep: ``[B, d]`` ô of the position that took the token's action (``bind``).
+          geo: ``[B, F]`` this position's window features (``bind``).
         Returns:
           ``(logits [B, A], updated caches)``.
         """
-        x = table[token]
+        x = self.token_inputs(table, token, prev_rep)
         new_caches = []
         for block, q, cache in zip(self.blocks, q_cross, caches):
             x, cache = block.step(x, rep, q, cache, pos, mask)
             new_caches.append(cache)
-        return self.head(x), tuple(new_caches)
+        return self._head(x, geo), tuple(new_caches)

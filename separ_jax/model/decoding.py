@@ -34,11 +34,24 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from separ_jax.model import geometry as geo_lib
 from separ_jax.model.config import NOOP
 from separ_jax.model.decoder import init_cache, step_mask
+from separ_jax.model.geometry import Geometry
 from separ_jax.model.network import SeparNetwork
 from separ_jax.model.order import to_agents, to_positions
 from separ_jax.model.types import DecodeOutput
+
+SHIELDED_LOGIT = -1e9
+"""Logit of a move the decoding shield forbids (its softmax weight underflows to exactly 0)."""
+
+
+def previous_real_index(real_pos: jax.Array) -> jax.Array:
+    """``[B, N]`` int32: the last real position ``j < k`` for each position k, -1 if none."""
+    n = real_pos.shape[-1]
+    real_idx = jnp.where(real_pos, jnp.arange(n, dtype=jnp.int32), -1)
+    last_upto = lax.cummax(real_idx, axis=1)  # last real position <= k
+    return jnp.concatenate([jnp.full_like(last_upto[:, :1], -1), last_upto[:, :-1]], 1)
 
 
 def previous_real_tokens(actions_pos: jax.Array, real_pos: jax.Array) -> jax.Array:
@@ -52,12 +65,35 @@ def previous_real_tokens(actions_pos: jax.Array, real_pos: jax.Array) -> jax.Arr
       ``1 + actions_pos[b, j]`` for the last real position ``j < k``. Without padding this is
       MAT's shifted one-hot input.
     """
-    n = actions_pos.shape[-1]
-    real_idx = jnp.where(real_pos, jnp.arange(n, dtype=jnp.int32), -1)
-    last_upto = lax.cummax(real_idx, axis=1)  # last real position <= k
-    last_before = jnp.concatenate([jnp.full_like(last_upto[:, :1], -1), last_upto[:, :-1]], 1)
+    last_before = previous_real_index(real_pos)
     prev_action = jnp.take_along_axis(actions_pos, jnp.maximum(last_before, 0), axis=1)
     return jnp.where(last_before >= 0, prev_action + 1, 0).astype(jnp.int32)
+
+
+def previous_real_reps(rep_pos: jax.Array, real_pos: jax.Array) -> jax.Array:
+    """``[B, N, d]``: ô of the last real position before k (zeros if none) — whose action
+    token k carries (bound tokens)."""
+    last_before = previous_real_index(real_pos)
+    prev = jnp.take_along_axis(rep_pos, jnp.maximum(last_before, 0)[..., None], axis=1)
+    return jnp.where((last_before >= 0)[..., None], prev, 0.0)
+
+
+def _layout(cfg, geometry: Geometry | None, order: jax.Array, real_pos: jax.Array):
+    """The grid :class:`~separ_jax.model.geometry.Layout` in position layout, or None when the
+    config reads no geometry."""
+    if not cfg.uses_geometry:
+        return None
+    if geometry is None:
+        raise ValueError("this model has bind or shield on: pass geometry= (the agents' positions and the map)")
+    return geo_lib.layout(to_positions(geometry.positions, order), geometry.obstacles, real_pos,
+                          cfg.bind_window)
+
+
+def _shielded(cfg, logits: jax.Array, allowed: jax.Array | None) -> jax.Array:
+    """Masked moves get a large finite negative logit: probability exactly 0, finite log-probs."""
+    if not cfg.shield:
+        return logits
+    return jnp.where(allowed, logits, SHIELDED_LOGIT)
 
 
 def sampling_noise(key: jax.Array, real_pos: jax.Array, num_actions: int) -> jax.Array:
@@ -88,7 +124,8 @@ def _finish(actions, logp, entropy, logits, real_pos, order) -> DecodeOutput:
 
 
 def decode_cached(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask: jax.Array,
-                  order: jax.Array, key: jax.Array | None, greedy: bool) -> DecodeOutput:
+                  order: jax.Array, key: jax.Array | None, greedy: bool,
+                  geometry: Geometry | None = None) -> DecodeOutput:
     """Autoregressive decoding with key/value caches, one ``lax.scan`` step per position.
 
     Args:
@@ -99,12 +136,14 @@ def decode_cached(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
       order: ``[B, N]`` int32 permutation, position -> agent.
       key: PRNG key for sampling (unused, may be None, when ``greedy``).
       greedy: Python bool (static): argmax instead of sampling.
+      geometry: the agents' cells and the map (required with ``bind`` or ``shield``).
     Returns:
-      :class:`DecodeOutput` in agent layout.
+      :class:`DecodeOutput` in agent layout (with the shield, ``logits`` are the masked ones).
     """
     cfg = network.config
     b, n, _ = obs_rep.shape
     rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
+    lay = _layout(cfg, geometry, order, real_pos)
     table, q_cross = network.apply(params, rep_pos, method=SeparNetwork.decoder_prepare)
     noise = (jnp.zeros((b, n, cfg.num_actions), jnp.float32) if greedy
              else sampling_noise(key, real_pos, cfg.num_actions))
@@ -113,25 +152,49 @@ def decode_cached(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
         return jnp.swapaxes(x, 0, 1)
 
     def body(carry, xs):
-        caches, token = carry
+        caches, token, prev_rep, claims = carry
         pos, rep_k, q_k, real_k, noise_k = xs
+        geo = allowed = None
+        if lay is not None:
+            geo, allowed = geo_lib.step_claims(lay, claims, pos)
         logits, caches = network.apply(params, table, token, rep_k, q_k, caches, pos,
                                        step_mask(real_pos, pos),
+                                       prev_rep if cfg.bind else None, geo if cfg.bind else None,
                                        method=SeparNetwork.decoder_step)
+        logits = _shielded(cfg, logits, allowed)
         action, logp, entropy = _choose(logits, noise_k, real_k, greedy)
         token = jnp.where(real_k, action + 1, token)  # padded positions pass the token on
-        return (caches, token), (action, logp, entropy, logits)
+        if cfg.bind:
+            prev_rep = jnp.where(real_k[:, None], rep_k, prev_rep)
+        if lay is not None:
+            claims = geo_lib.record(lay, claims, pos, action, real_k)
+        return (caches, token, prev_rep, claims), (action, logp, entropy, logits)
 
     xs = (jnp.arange(n, dtype=jnp.int32), pos_major(rep_pos), tuple(map(pos_major, q_cross)),
           pos_major(real_pos), pos_major(noise))
-    carry0 = (init_cache(cfg, b, n), jnp.zeros((b,), jnp.int32))
+    prev_rep0 = jnp.zeros((b, obs_rep.shape[-1]), obs_rep.dtype) if cfg.bind else None
+    claims0 = None if lay is None else geo_lib.StepClaims.empty(b, n, lay.num_cells)
+    carry0 = (init_cache(cfg, b, n), jnp.zeros((b,), jnp.int32), prev_rep0, claims0)
     _, ys = lax.scan(body, carry0, xs, unroll=cfg.decode_unroll)
     return _finish(*map(pos_major, ys), real_pos, order)
 
 
+def _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay):
+    """Teacher-forced logits ``[B, N, A]`` (position layout) of a given joint action."""
+    cfg = network.config
+    tokens = previous_real_tokens(actions_pos, real_pos)
+    geo = allowed = None
+    if lay is not None:
+        geo, allowed = geo_lib.parallel_claims(lay, actions_pos, real_pos)
+    prev_rep = previous_real_reps(rep_pos, real_pos) if cfg.bind else None
+    logits = network.apply(params, tokens, rep_pos, real_pos, prev_rep,
+                           geo if cfg.bind else None, method=SeparNetwork.decoder_parallel)
+    return _shielded(cfg, logits, allowed)
+
+
 def decode_teacher_forced(network: SeparNetwork, params, obs_rep: jax.Array,
-                          agent_mask: jax.Array, order: jax.Array, actions: jax.Array
-                          ) -> DecodeOutput:
+                          agent_mask: jax.Array, order: jax.Array, actions: jax.Array,
+                          geometry: Geometry | None = None) -> DecodeOutput:
     """One parallel causal pass giving log pi of *given* actions (training / BC).
 
     Args:
@@ -139,6 +202,8 @@ def decode_teacher_forced(network: SeparNetwork, params, obs_rep: jax.Array,
       agent_mask: ``[B, N]`` bool.
       order: ``[B, N]`` int32 permutation, the order the actions were decoded in.
       actions: ``[B, N]`` int actions (agent layout); entries of padded slots are ignored.
+      geometry: as for :func:`decode_cached` (the same shield mask and window features, from
+        the given actions of the predecessors).
     Returns:
       :class:`DecodeOutput` (agent layout) whose ``actions`` are the given ones (NOOP if padded)
       and whose log-probs equal :func:`decode_cached`'s for the same actions and order.
@@ -146,9 +211,8 @@ def decode_teacher_forced(network: SeparNetwork, params, obs_rep: jax.Array,
     cfg = network.config
     rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
     actions_pos = jnp.clip(to_positions(actions, order), 0, cfg.num_actions - 1).astype(jnp.int32)
-    tokens = previous_real_tokens(actions_pos, real_pos)
-    logits = network.apply(params, tokens, rep_pos, real_pos,
-                           method=SeparNetwork.decoder_parallel)
+    lay = _layout(cfg, geometry, order, real_pos)
+    logits = _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay)
     logp_all = jax.nn.log_softmax(logits, axis=-1)
     logp = jnp.take_along_axis(logp_all, actions_pos[..., None], axis=-1)[..., 0]
     entropy = -jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1)
@@ -158,7 +222,7 @@ def decode_teacher_forced(network: SeparNetwork, params, obs_rep: jax.Array,
 
 def decode_full_recompute(network: SeparNetwork, params, obs_rep: jax.Array,
                           agent_mask: jax.Array, order: jax.Array, key: jax.Array | None,
-                          greedy: bool) -> DecodeOutput:
+                          greedy: bool, geometry: Geometry | None = None) -> DecodeOutput:
     """BASELINE, not for training: decode the way public MAT / Mava do, re-running the whole
     parallel decoder over all N positions for every agent and keeping row k.
 
@@ -169,20 +233,19 @@ def decode_full_recompute(network: SeparNetwork, params, obs_rep: jax.Array,
     cfg = network.config
     b, n, _ = obs_rep.shape
     rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
+    lay = _layout(cfg, geometry, order, real_pos)
     noise = (jnp.zeros((b, n, cfg.num_actions), jnp.float32) if greedy
              else sampling_noise(key, real_pos, cfg.num_actions))
-    later = jnp.arange(n)[None, :]
 
-    def body(tokens, pos):
-        logits_all = network.apply(params, tokens, rep_pos, real_pos,
-                                   method=SeparNetwork.decoder_parallel)
+    def body(actions_pos, pos):
+        # Row pos reads only positions < pos, which are decided; later entries are placeholders.
+        logits_all = _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay)
         logits = lax.dynamic_index_in_dim(logits_all, pos, axis=1, keepdims=False)
         real_k = lax.dynamic_index_in_dim(real_pos, pos, axis=1, keepdims=False)
         noise_k = lax.dynamic_index_in_dim(noise, pos, axis=1, keepdims=False)
         action, logp, entropy = _choose(logits, noise_k, real_k, greedy)
-        # Every later position's "previous real action" is now this one (if real).
-        tokens = jnp.where((later > pos) & real_k[:, None], (action + 1)[:, None], tokens)
-        return tokens, (action, logp, entropy, logits)
+        actions_pos = lax.dynamic_update_index_in_dim(actions_pos, action[:, None], pos, axis=1)
+        return actions_pos, (action, logp, entropy, logits)
 
     _, ys = lax.scan(body, jnp.zeros((b, n), jnp.int32), jnp.arange(n, dtype=jnp.int32))
     return _finish(*(jnp.swapaxes(y, 0, 1) for y in ys), real_pos, order)

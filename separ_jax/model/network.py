@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 from separ_jax.model.config import ModelConfig
 from separ_jax.model.decoder import Decoder
 from separ_jax.model.encoder import Encoder
 from separ_jax.model.feature_extractor import FeatureExtractor
+from separ_jax.model.geometry import num_window_features
 from separ_jax.model.types import BlockCache, LSTMCarry
 
 
@@ -35,7 +37,11 @@ class SeparNetwork(nn.Module):
         with the agents decoded in index order."""
         _, z = self.features(obs, carry, reset)
         rep, values = self.encoder(z, agent_mask)
-        return self.decoder.parallel(tokens, rep, agent_mask), values
+        prev_rep = geo = None
+        if self.config.bind:
+            prev_rep = jnp.zeros_like(rep)
+            geo = jnp.zeros((*tokens.shape, num_window_features(self.config.bind_window)), rep.dtype)
+        return self.decoder.parallel(tokens, rep, agent_mask, prev_rep, geo), values
 
     def embed(self, obs: jax.Array) -> jax.Array:
         """CNN part: ``[..., 13, m, m]`` -> ``[..., F]``."""
@@ -57,11 +63,13 @@ class SeparNetwork(nn.Module):
 
     def decoder_step(self, table: jax.Array, token: jax.Array, rep: jax.Array,
                      q_cross: tuple[jax.Array, ...], caches: tuple[BlockCache, ...],
-                     pos: jax.Array, mask: jax.Array) -> tuple[jax.Array, tuple[BlockCache, ...]]:
+                     pos: jax.Array, mask: jax.Array, prev_rep: jax.Array | None = None,
+                     geo: jax.Array | None = None) -> tuple[jax.Array, tuple[BlockCache, ...]]:
         """One cached decoding position (see :meth:`Decoder.step`)."""
-        return self.decoder.step(table, token, rep, q_cross, caches, pos, mask)
+        return self.decoder.step(table, token, rep, q_cross, caches, pos, mask, prev_rep, geo)
 
-    def decoder_parallel(self, tokens: jax.Array, rep_pos: jax.Array, real_pos: jax.Array
+    def decoder_parallel(self, tokens: jax.Array, rep_pos: jax.Array, real_pos: jax.Array,
+                         prev_rep: jax.Array | None = None, geo: jax.Array | None = None
                          ) -> jax.Array:
         """Teacher-forced logits ``[B, N, A]`` (see :meth:`Decoder.parallel`)."""
-        return self.decoder.parallel(tokens, rep_pos, real_pos)
+        return self.decoder.parallel(tokens, rep_pos, real_pos, prev_rep, geo)
