@@ -225,8 +225,9 @@ LEGACY_VALUES = {
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # The CPU demo (the defaults): MAPD with 8 agents on warehouse_small, tiny model, mixed RL + BC;
-    # about 4.5 minutes on a 2-core CPU, greedy policy ~80% of the PIBT expert (benchmarks/learning.py).
+    # The CPU demo (the defaults): MAPD with 8 agents on warehouse_small, tiny model, mixed RL + BC,
+    # bound tokens + shield + per-agent credit + PIBT's commit order: greedy policy 96-99% of the
+    # PIBT expert (benchmarks/learning.py; RESULTS.md "Coordination").
     "demo": {},
     # A couple of iterations of everything, for checks (< 2 minutes).
     "smoke": {"env.map": "warehouse_tiny", "iterations": 2, "chunk": 1, "num_envs": 2, "rollout_steps": 8, "model": "tiny",
