@@ -1,23 +1,35 @@
-"""Training speed: agent-steps per second of whole training iterations, and the FLOP/s they reach.
+"""Training speed and memory: agent-steps per second of whole training iterations, where the time
+goes, peak memory, and the FLOP/s they reach.
 
-For each model preset (default ``tiny`` and ``paper``) this builds the training program of the
-demo config (``separ train``'s default: MAPD, 8 agents on a warehouse, 8 envs x 32 steps, 4
-epochs x 2 minibatches; ``--set key=value`` changes any key) and times whole iterations:
-rollout with observations, PIBT labels and cached autoregressive decoding, GAE, and the PPO + BC
-updates — the jitted chunk the CLI runs, with one iteration per call. The compile is excluded;
-each timed call is ended by ``block_until_ready`` and the state is threaded from call to call as
-in training. Reported per preset: seconds per iteration (median), agent-steps/s (= T·B·N /
-seconds), the rollout alone (the same jitted rollout, timed separately), model FLOPs per
-agent-step of an iteration (analytic, :func:`separ_jax.model.flops.training_flops_per_agent_step`:
-executed matmul FLOPs, backward = 2x forward) and the achieved FLOP/s.
+For each model preset (default ``tiny``) and each agent count (default 8, 64 and 256) this builds
+the training program of the demo config (``separ train``'s default: MAPD on warehouse_small,
+8 envs x 32 steps, the default PPO epochs and minibatches; ``--set key=value`` changes any key)
+with ``env.num_agents = N`` and times:
 
-Baseline, measured in the same run: this machine's float32 matrix-multiply rate, the median
-of ``--repeats`` jitted ``n x n @ n x n`` products (``--matmul-n``, default 2048). The ratio
-printed is achieved model FLOP/s / matmul FLOP/s — how much of the machine's dense-matmul speed a
-training iteration turns into model arithmetic.
+* whole iterations: the jitted chunk the CLI runs, one iteration per call (rollout with
+  observations, PIBT labels and cached autoregressive decoding, GAE, the PPO + BC updates);
+* the two halves on their own (``Trainer.collect``: the rollout; ``Trainer.learn``: GAE and
+  the updates), each jitted by itself on the same state;
+* inside the update, the feature extractor's CNN forward + backward over one minibatch
+  (times the number of minibatch steps), the part that dominates the update on CPU.
 
-    python benchmarks/train_throughput.py [--presets tiny,paper] [--repeats 5] [--json]
-                                          [--set key=value ...] [--matmul-n 2048]
+The compile is excluded (reported separately); each timed call ends with ``block_until_ready``
+and the state is threaded from call to call as in training. Each (preset, N) row runs in a
+fresh subprocess, so ``peak_rss_gb`` (the process's maximum resident set) is that row's alone;
+beside it ``estimated_train_memory_gb`` is ``separ model-info``'s estimate
+(:func:`separ_jax.model.memory.training_memory`) for the same shapes.
+
+Baseline, measured in the same run: this machine's float32 matrix-multiply rate (the median of
+jitted ``n x n @ n x n`` products, ``--matmul-n``). The ratio printed is achieved model FLOP/s /
+matmul FLOP/s: how much of the machine's dense-matmul speed an iteration turns into model
+arithmetic.
+
+    python benchmarks/train_throughput.py [--presets tiny] [--agents 8 64 256] [--repeats 3]
+                                          [--json] [--set key=value ...] [--matmul-n 2048]
+
+``--json`` prints one object: ``machine``, ``matmul`` and ``rows`` (one per preset and N, with
+``preset``, ``agents``, ``agent_steps_per_s``, ``rollout_agent_steps_per_s``,
+``update_agent_steps_per_s``, ``peak_rss_gb``, ``profile`` ...).
 """
 
 from __future__ import annotations
@@ -25,7 +37,9 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import resource
 import statistics
+import subprocess
 import sys
 import time
 
@@ -53,96 +67,173 @@ def matmul_flops(n: int, repeats: int) -> dict:
     return {"n": n, "seconds": seconds, "flops_per_s": 2.0 * n ** 3 / seconds}
 
 
-def train_speed(preset: str, overrides: list[str], repeats: int, log=print) -> dict:
-    """Times whole training iterations of the demo config with model ``preset``."""
+def _median_time(fn, args, repeats: int) -> float:
     import jax
 
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def train_speed(preset: str, agents: int, overrides: list[str], repeats: int) -> dict:
+    """Times whole training iterations, their halves and the update's CNN (see the module doc)
+    for model ``preset`` with ``agents`` agents; returns one row."""
+    import jax
+    import jax.numpy as jnp
+
     from separ_jax.config import resolve_config
-    from separ_jax.model import make_config
     from separ_jax.model.flops import training_flops_per_agent_step
+    from separ_jax.model.memory import training_memory
+    from separ_jax.model.network import SeparNetwork
     from separ_jax.train import Trainer
 
-    config = resolve_config("demo", None, [f"model={preset}", *overrides])
+    config = resolve_config("demo", None, [f"model={preset}", f"env.num_agents={agents}", *overrides])
     trainer = Trainer(config)
     runner = trainer.init(jax.random.PRNGKey(config.seed))
     t0 = time.perf_counter()
     runner, _ = jax.block_until_ready(trainer.run_chunk(runner, 1))
     compile_s = time.perf_counter() - t0
-    times = []
+    iteration_s = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        runner, metrics = jax.block_until_ready(trainer.run_chunk(runner, 1))
-        times.append(time.perf_counter() - t0)
+        runner, _ = jax.block_until_ready(trainer.run_chunk(runner, 1))
+        iteration_s.append(time.perf_counter() - t0)
     assert not bool(runner.nonfinite), "training state went non-finite during the benchmark"
 
-    rollout = jax.jit(lambda r: trainer.rollout(r.params, trainer.env.params, trainer.tables, r.policy, r.key))
-    jax.block_until_ready(rollout(runner))
-    roll_times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(rollout(runner))
-        roll_times.append(time.perf_counter() - t0)
+    env_params, tables = trainer.env.params, trainer.tables
+    collect = jax.jit(trainer.collect)
+    learn = jax.jit(trainer.learn)
+    collected = jax.block_until_ready(collect(runner, env_params, tables))
+    jax.block_until_ready(learn(runner, collected, env_params.obstacles))
+    collect_s = _median_time(collect, (runner, env_params, tables), repeats)
+    learn_s = _median_time(learn, (runner, collected, env_params.obstacles), repeats)
 
-    n, b, t = config.env.num_agents, config.num_envs, config.rollout_steps
+    # The update's CNN: forward + backward over one minibatch's observations, in a scan of the
+    # update's minibatch steps (the update runs its CNN inside scans too).
+    model = trainer.model
+    steps = config.ppo.epochs * config.ppo.minibatches
+    size = config.num_envs // config.ppo.minibatches
+    obs_mb = collected.traj.obs[:, :size]
+
+    def cnn_updates(params, obs):
+        def body(acc, _):
+            g = jax.grad(lambda p: jnp.sum(model.network.apply(p, obs, method=SeparNetwork.embed)))(params)
+            return jax.tree.map(jnp.add, acc, g), None
+        return jax.lax.scan(body, jax.tree.map(jnp.zeros_like, params), None, length=steps)[0]
+
+    cnn = jax.jit(cnn_updates)
+    jax.block_until_ready(cnn(runner.params, obs_mb))
+    cnn_s = _median_time(cnn, (runner.params, obs_mb), repeats)
+
+    n, b, t = agents, config.num_envs, config.rollout_steps
     agent_steps = n * b * t
-    seconds = statistics.median(times)
-    flops = training_flops_per_agent_step(make_config(preset, fov=config.env.fov), n, t, config.ppo.epochs,
+    seconds = statistics.median(iteration_s)
+    cfg = config.model.model_config(config.env.fov)
+    flops = training_flops_per_agent_step(cfg, n, t, config.ppo.epochs,
                                           expert_stream=config.loss.bc_source in ("expert", "both"))
-    out = {
+    estimate = training_memory(cfg, agents=n, num_envs=b, rollout_steps=t,
+                               minibatches=config.ppo.minibatches)
+    peak_rss_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+    return {
         "preset": preset, "map": config.env.map, "agents": n, "num_envs": b, "rollout_steps": t,
         "epochs": config.ppo.epochs, "minibatches": config.ppo.minibatches,
-        "compile_and_first_s": round(compile_s, 1), "iteration_s": seconds, "iteration_s_min": min(times),
-        "rollout_s": statistics.median(roll_times), "agent_steps_per_s": agent_steps / seconds,
-        "rollout_agent_steps_per_s": agent_steps / statistics.median(roll_times),
+        "compile_and_first_s": round(compile_s, 1), "iteration_s": seconds, "iteration_s_min": min(iteration_s),
+        "rollout_s": collect_s, "update_s": learn_s,
+        "agent_steps_per_s": agent_steps / seconds,
+        "rollout_agent_steps_per_s": agent_steps / collect_s,
+        "update_agent_steps_per_s": agent_steps / learn_s,
+        "profile": {
+            "rollout_fraction": collect_s / (collect_s + learn_s),
+            "update_fraction": learn_s / (collect_s + learn_s),
+            "update_cnn_forward_backward_s": cnn_s,
+            "update_cnn_fraction_of_update": cnn_s / learn_s,
+        },
+        "peak_rss_gb": peak_rss_gb,
+        "estimated_train_memory_gb": estimate["train_memory_gb"],
         "flops_per_agent_step": {"rollout": flops.rollout, "update": flops.update,
                                  "expert_rollout": flops.expert_rollout, "total": flops.total},
         "model_flops_per_s": flops.total * agent_steps / seconds,
         "repeats": repeats,
     }
-    log(f"  {preset}: compile {compile_s:.0f}s, {seconds:.2f} s/iteration ({agent_steps} agent-steps), "
-        f"rollout {out['rollout_s']:.2f} s")
-    return out
+
+
+def _row_in_subprocess(preset: str, agents: int, overrides: list[str], repeats: int, log) -> dict:
+    cmd = [sys.executable, __file__, "--row", preset, str(agents), "--repeats", str(repeats)]
+    for o in overrides:
+        cmd += ["--set", o]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        tail = proc.stderr.strip().splitlines()[-1:] or ["(no output)"]
+        raise RuntimeError(f"row {preset} N={agents} failed (exit {proc.returncode}): {tail[0]}")
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    log(f"  {preset} N={agents}: {row['agent_steps_per_s']:,.0f} agent-steps/s "
+        f"({row['iteration_s']:.2f} s/iteration; rollout {row['rollout_s']:.2f} s, update {row['update_s']:.2f} s), "
+        f"peak RSS {row['peak_rss_gb']:.2f} GB, compile {row['compile_and_first_s']:.0f} s "
+        f"[{time.perf_counter() - t0:.0f} s]")
+    return row
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--presets", default="tiny,paper")
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--presets", default="tiny")
+    parser.add_argument("--agents", type=int, nargs="+", default=[8, 64, 256], metavar="N")
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--matmul-n", type=int, default=2048)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a key of the demo config (as separ train --set)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--row", nargs=2, metavar=("PRESET", "N"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.repeats < 1 or args.matmul_n < 1:
-        print("train_throughput: error: --repeats and --matmul-n must be positive", file=sys.stderr)
+    if args.repeats < 1 or args.matmul_n < 1 or any(n < 1 for n in args.agents):
+        print("train_throughput: error: --repeats, --matmul-n and --agents must be positive", file=sys.stderr)
         return 2
     from env.errors import InputError
 
+    if args.row:  # one row, in this (fresh) process: its peak RSS is the row's own
+        try:
+            row = train_speed(args.row[0], int(args.row[1]), args.set, args.repeats)
+        except InputError as e:
+            print(f"train_throughput: error: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(row))
+        return 0
+
     log = (lambda *a, **k: print(*a, **k, file=sys.stderr)) if args.json else print
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
     try:
-        runs = [train_speed(p.strip(), args.set, args.repeats, log) for p in args.presets.split(",") if p.strip()]
+        from separ_jax.config import resolve_config
+
+        for p in presets:  # bad presets or keys: one line before any subprocess starts
+            resolve_config("demo", None, [f"model={p}", *args.set])
+        rows = [_row_in_subprocess(p, n, args.set, args.repeats, log) for p in presets for n in args.agents]
     except InputError as e:
         print(f"train_throughput: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:
+        print(f"train_throughput: error: {e}", file=sys.stderr)
+        return 1
     mm = matmul_flops(args.matmul_n, args.repeats)
-    for r in runs:
+    for r in rows:
         r["fraction_of_matmul"] = r["model_flops_per_s"] / mm["flops_per_s"]
-    report = {"machine": machine(), "matmul": mm, "runs": runs}
+    report = {"machine": machine(), "matmul": mm, "rows": rows}
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    m = report["machine"]
-    print(f"machine: {describe(m)}")
+    print(f"machine: {describe(report['machine'])}")
     print(f"matmul baseline: float32 {mm['n']}^3 in {1e3 * mm['seconds']:.1f} ms = {mm['flops_per_s'] / 1e9:.1f} GFLOP/s")
-    print("| preset | map | N | B x T | s / iteration | agent-steps/s | rollout agent-steps/s | "
-          "MFLOP / agent-step (rollout + update) | model GFLOP/s | of matmul |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for r in runs:
-        f = r["flops_per_agent_step"]
-        print(f"| {r['preset']} | {r['map']} | {r['agents']} | {r['num_envs']} x {r['rollout_steps']} | "
-              f"{r['iteration_s']:.2f} | {r['agent_steps_per_s']:,.0f} | {r['rollout_agent_steps_per_s']:,.0f} | "
-              f"{f['total'] / 1e6:.1f} ({f['rollout'] / 1e6:.2f} + {f['update'] / 1e6:.1f}) | "
-              f"{r['model_flops_per_s'] / 1e9:.2f} | {100 * r['fraction_of_matmul']:.1f}% |")
+    print("| preset | N | B x T | s / iteration | agent-steps/s | rollout agent-steps/s | update agent-steps/s | "
+          "update CNN share | peak RSS GB (estimate) | model GFLOP/s | of matmul |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['preset']} | {r['agents']} | {r['num_envs']} x {r['rollout_steps']} | {r['iteration_s']:.2f} | "
+              f"{r['agent_steps_per_s']:,.0f} | {r['rollout_agent_steps_per_s']:,.0f} | {r['update_agent_steps_per_s']:,.0f} | "
+              f"{100 * r['profile']['update_cnn_fraction_of_update']:.0f}% | {r['peak_rss_gb']:.2f} "
+              f"({r['estimated_train_memory_gb']:.2f}) | {r['model_flops_per_s'] / 1e9:.2f} | "
+              f"{100 * r['fraction_of_matmul']:.1f}% |")
     return 0
 
 

@@ -79,17 +79,22 @@ class ModelSettings:
         go; :mod:`separ_jax.model.geometry`). False = the paper's plain MAT decoder.
       shield: the decoding shield (no move into an obstacle, into a predecessor's claimed
         cell, or swapping with a predecessor; a pushed agent moves if it can).
+      remat: recompute the feature extractor's CNN in the backward pass instead of keeping its
+        activations (``jax.checkpoint``): the same numbers, about 25% more update time, and the
+        update's CNN memory drops to the observations alone (``separ model-info``'s
+        ``train_memory_gb``). For large N.
     """
 
     preset: str = "tiny"
     bind: bool = True
     shield: bool = True
+    remat: bool = False
 
     def model_config(self, fov: int):
         """The :class:`separ_jax.model.config.ModelConfig` these settings build (``fov``: m)."""
         from separ_jax.model.config import make_config
 
-        return make_config(self.preset, fov=fov, bind=self.bind, shield=self.shield)
+        return make_config(self.preset, fov=fov, bind=self.bind, shield=self.shield, remat=self.remat)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,7 +172,7 @@ class TrainConfig:
     """
 
     seed: int = 0
-    iterations: int = 120
+    iterations: int = 60
     chunk: int = 5
     num_envs: int = 8
     rollout_steps: int = 32

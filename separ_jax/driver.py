@@ -8,6 +8,10 @@ Run directory layout::
     DIR/checkpoint.msgpack  the whole training state at the last checkpoint (atomic)
     DIR/eval.json           the final greedy evaluation against the expert, if any
 
+In a multi-host run (:mod:`separ_jax.multihost`) only process 0 reads and writes the run
+directory; the other processes take its decisions and its starting state, and join the gather
+of the state at each checkpoint.
+
 The driver runs ``config.chunk`` iterations per call of the jitted chunk, so each chunk length
 compiles once; it checkpoints at the first chunk boundary at or after every
 ``checkpoint_every`` iterations and at the end. A run killed at any moment resumes from its last
@@ -52,7 +56,7 @@ import jax
 import numpy as np
 
 from env.errors import InputError
-from separ_jax import checkpoint
+from separ_jax import checkpoint, multihost
 from separ_jax.config import TrainConfig, flatten, from_dict, to_toml
 from separ_jax.progress import MetricsWriter, Progress, read_metrics
 
@@ -287,31 +291,41 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
     """
     from separ_jax.train import Trainer
 
-    plan = plan_run(config, out_dir, resume=resume, force=force)
+    # Multi-host (separ_jax.multihost): process 0 alone reads and writes out_dir; a refusal there
+    # stops every process, and the others start from its state. On one process these are plain calls.
+    writer = multihost.is_writer()
+    plan = multihost.on_writer(lambda: plan_run(config, out_dir, resume=resume, force=force))  # None off process 0
     config_path = os.path.join(out_dir, CONFIG_FILE)
     ckpt_path = os.path.join(out_dir, checkpoint.FILENAME)
     if trainer is None:
-        trainer = Trainer(config)  # before anything is written: a bad map or device count fails here
+        # before anything is written: a bad map or device count fails here
+        trainer = multihost.everywhere(lambda: Trainer(config))
     elif _compiled_part(trainer.config) != _compiled_part(config):
         raise ValueError("run_training: the trainer was built for another config")
     runner = trainer.init(jax.random.PRNGKey(config.seed))
-    done = plan.done
-    if resume and plan.run_dir.has_checkpoint:
-        runner, _ = checkpoint.load(ckpt_path, runner)  # shapes checked before anything is written
+
+    def start():  # on process 0: shapes checked before anything is written
+        if resume and plan.run_dir.has_checkpoint:
+            return checkpoint.load(ckpt_path, runner)[0], plan.done
+        return runner, plan.done
+
+    started = multihost.on_writer(start)  # every process calls it; None off process 0
+    runner, done = multihost.share(started if writer else (runner, 0))
+    done = int(done)
     runner = trainer.place(runner)
 
-    _begin(plan)
+    multihost.on_writer(lambda: _begin(plan))  # process 0 writes; its failure stops every process
     if on_start is not None:
         on_start()
-    metrics = MetricsWriter(os.path.join(out_dir, METRICS_FILE))
+    metrics = MetricsWriter(os.path.join(out_dir, METRICS_FILE)) if writer else None  # multi-host: process 0 only
     last = {}
-    if resume:
+    if resume and writer:
         metrics.truncate_after(done)  # done = 0 without a checkpoint: an empty file, never appended to
         rows = read_metrics(metrics.path) if os.path.exists(metrics.path) else []
         if rows and rows[-1].get("iteration") == done:
             last = rows[-1]  # a resume with nothing left to do still reports the run's last row
         log(f"resuming {out_dir} at iteration {done}/{config.iterations}")
-    checkpoint.atomic_write_text(config_path, to_toml(config))
+    multihost.on_writer(lambda: checkpoint.atomic_write_text(config_path, to_toml(config)))
 
     total = config.iterations if stop_after is None else min(config.iterations, stop_after)
     agent_steps_per_it = config.num_envs * config.rollout_steps * config.env.num_agents
@@ -332,15 +346,19 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
             rows.append(row)
         bad = [r["iteration"] for r in rows if r["nonfinite"]]
         if bad:
-            metrics.write([r for r in rows if r["iteration"] < bad[0]])
+            if writer:
+                metrics.write([r for r in rows if r["iteration"] < bad[0]])
             raise NonFiniteLoss(
                 f"non-finite loss or parameters at iteration {bad[0]}: training stopped; "
                 f"the last good checkpoint ({ckpt_path if os.path.exists(ckpt_path) else 'none yet'}) is kept"
             )
-        metrics.write(rows)
+        if writer:
+            metrics.write(rows)
         runner, done, last = new_runner, done + length, rows[-1]
         if done >= next_ckpt or done >= total:
-            checkpoint.save(ckpt_path, runner, {"iteration": done, "config": flatten(config)})
+            state = multihost.to_host(runner, trainer.mesh)  # multi-host: every process joins the gather
+            meta = {"iteration": done, "config": flatten(config)}
+            multihost.on_writer(lambda: checkpoint.save(ckpt_path, state, meta))  # process 0 writes
             next_ckpt = (done // config.checkpoint_every + 1) * config.checkpoint_every
         progress.update(done, f"throughput {last['throughput']:.3f} | agree {last['expert_agreement']:.2f} | "
                               f"bc {last['bc_loss']:.3f} | {last['agent_steps_per_s']:,.0f} agent-steps/s")

@@ -23,10 +23,14 @@ keys, so trajectories agree as long as no logit sits within rounding of a sampli
 Checkpoints gather the state to the host and are independent of D: a run may resume on another
 device count.
 
-Multi-host: call ``jax.distributed.initialize()`` before building the trainer and set
-``devices = 0``; ``jax.devices()`` then lists every host's devices and the same mesh spans
-them. Only the single-host path (real or ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-CPU devices) is tested here.
+Multi-host (:mod:`separ_jax.multihost`; ``separ train --coordinator HOST:PORT --num-processes P
+--process-id I``, one process per host): after ``jax.distributed.initialize`` ``jax.devices()``
+lists every process's devices and the same mesh spans them (``devices = 0``); :func:`shard`
+then builds each global array from the host state every process holds alike, each process
+filling its own devices' shards. Tested on one host in ``tests/test_multihost.py``: two
+processes with one CPU device each (gloo collectives) end with the parameters of one process
+on 2 forced CPU devices (``1e-4`` relative asserted; equal in fact). Several real hosts, and
+GPUs across hosts, are not tested here.
 """
 
 from __future__ import annotations
@@ -70,4 +74,9 @@ def runner_shardings(runner, mesh: Mesh):
 
 def shard(runner, mesh: Mesh):
     """``runner`` placed on ``mesh`` with :func:`runner_shardings`."""
-    return jax.device_put(runner, runner_shardings(runner, mesh))
+    shardings = runner_shardings(runner, mesh)
+    if jax.process_count() > 1:  # a mesh over several processes: each fills its own shards
+        from separ_jax import multihost
+
+        return multihost.place(runner, shardings)
+    return jax.device_put(runner, shardings)

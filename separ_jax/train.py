@@ -91,6 +91,21 @@ class Transition:
     blocked: jax.Array  # [B, N] bool
 
 
+@struct.dataclass
+class Collected:
+    """What :meth:`Trainer.collect` hands to :meth:`Trainer.learn` (one iteration's data)."""
+
+    policy: RolloutState  # the behaviour stream after the rollout
+    traj: Transition  # [T, B, ...]
+    carry0: Any  # LSTMCarry [B, N, L] that went into the rollout (the update replays from it)
+    last_values: jax.Array  # [B, N] values of the states after the rollout (bootstrap)
+    expert: RolloutState  # the expert stream (advanced only with bc_source expert/both)
+    expert_traj: Any  # Transition [T, B, ...] of the expert stream, or None
+    expert_carry0: Any  # its LSTM carry before the rollout, or None
+    key: jax.Array  # the runner's next key
+    update_key: jax.Array  # the key of the update's minibatch permutations
+
+
 def transition_of(step: StepRecord) -> Transition:
     """The training view of one engine step (what the update reads)."""
     x = step.extras
@@ -265,8 +280,9 @@ class Trainer:
         mean["bc_weight"] = bc_weight
         return params, opt_state, bad, mean
 
-    def iteration(self, runner: RunnerState, env_params=None, tables=None) -> tuple[RunnerState, dict]:
-        """One rollout-and-update iteration (pure). Returns the new state and scalar metrics.
+    def collect(self, runner: RunnerState, env_params=None, tables=None) -> "Collected":
+        """The rollout half of an iteration (pure): T steps of the behaviour stream (and of the
+        expert stream with ``loss.bc_source`` expert/both) and the bootstrap values.
 
         ``env_params``/``tables`` default to this trainer's map (pass them to keep them out of
         the compiled program as constants).
@@ -275,17 +291,28 @@ class Trainer:
         env_params = self.env.params if env_params is None else env_params
         tables = self.tables if tables is None else tables
         key, k_roll, k_eroll, k_upd = jax.random.split(runner.key, 4)
-        start = runner.policy
-        policy, traj = self.rollout(runner.params, env_params, tables, start, k_roll)
+        policy, traj = self.rollout(runner.params, env_params, tables, runner.policy, k_roll)
         obs = observe_batch(env_params, policy.env, tables, cfg.env.fov)
         last = self.model.encode(runner.params, obs, policy.policy.carry, policy.policy.reset).values
-        advantages, returns, value_stats = self.advantages(runner, traj, last)
         expert_stream, expert_traj, expert_carry0 = runner.expert, None, None
         if cfg.loss.bc_source in ("expert", "both"):
             expert_carry0 = runner.expert.policy.carry
             expert_stream, expert_traj = self.expert_rollout(runner.params, env_params, tables, runner.expert, k_eroll)
-        params, opt_state, bad, stats = self._update(runner, traj, start.policy.carry, advantages, returns,
-                                                     expert_traj, expert_carry0, k_upd, env_params.obstacles)
+        return Collected(policy=policy, traj=traj, carry0=runner.policy.policy.carry, last_values=last,
+                         expert=expert_stream, expert_traj=expert_traj, expert_carry0=expert_carry0,
+                         key=key, update_key=k_upd)
+
+    def learn(self, runner: RunnerState, collected: "Collected", obstacles=None) -> tuple[RunnerState, dict]:
+        """The update half of an iteration (pure): GAE, the PPO + BC epochs on ``collected``
+        and the iteration's scalar metrics. ``obstacles [H, W]``: the map (default: this
+        trainer's)."""
+        cfg = self.config
+        obstacles = self.env.params.obstacles if obstacles is None else obstacles
+        traj = collected.traj
+        advantages, returns, value_stats = self.advantages(runner, traj, collected.last_values)
+        params, opt_state, bad, stats = self._update(runner, traj, collected.carry0, advantages, returns,
+                                                     collected.expert_traj, collected.expert_carry0,
+                                                     collected.update_key, obstacles)
         steps = cfg.rollout_steps * cfg.num_envs
         metrics = dict(stats)
         metrics.update(
@@ -298,9 +325,16 @@ class Trainer:
                                 else losses.denormalize_values(traj.values, runner.value_stats)),
             nonfinite=bad,
         )
-        runner = runner.replace(params=params, opt_state=opt_state, policy=policy, expert=expert_stream, key=key,
-                                iteration=runner.iteration + 1, nonfinite=bad, value_stats=value_stats)
+        runner = runner.replace(params=params, opt_state=opt_state, policy=collected.policy,
+                                expert=collected.expert, key=collected.key, iteration=runner.iteration + 1,
+                                nonfinite=bad, value_stats=value_stats)
         return runner, metrics
+
+    def iteration(self, runner: RunnerState, env_params=None, tables=None) -> tuple[RunnerState, dict]:
+        """One rollout-and-update iteration (pure): :meth:`collect` then :meth:`learn`.
+        Returns the new state and scalar metrics."""
+        env_params = self.env.params if env_params is None else env_params
+        return self.learn(runner, self.collect(runner, env_params, tables), env_params.obstacles)
 
     def _run_chunk(self, runner: RunnerState, env_params, tables, length: int):
         """``length`` iterations in one ``lax.scan`` (jitted as :attr:`run_chunk`, length static)."""

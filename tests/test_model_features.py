@@ -102,3 +102,43 @@ def test_every_odd_fov_gives_a_vector_x0(fov):
     out = jax.eval_shape(model.features, shapes, jnp.zeros((1, 2, 13, fov, fov), jnp.uint8),
                          model.initial_carry(1, 2), jnp.zeros((1, 2), bool))
     assert out.z.shape == (1, 2, model.config.lstm_dim)
+
+
+@pytest.mark.parametrize("padding,k,hw,c_in,c_out", [
+    ("SAME", 3, 7, 13, 8), ("SAME", 3, 5, 8, 16), ("SAME", 2, 6, 3, 4),
+    ("VALID", 2, 2, 16, 32), ("VALID", 3, 7, 4, 5),
+])
+def test_conv_layer_equals_flax_conv_forward_and_gradients(padding, k, hw, c_in, c_out):
+    """``layers.Conv`` (XLA's conv forward, custom backward) is ``nn.Conv``: same parameters,
+    same outputs, same gradients for the kernel, the bias and the input."""
+    import flax.linen as nn
+
+    from separ_jax.model.layers import Conv
+
+    x = jax.random.normal(jax.random.PRNGKey(hw), (3, hw, hw, c_in))
+    ours, ref = Conv(c_out, k, padding=padding), nn.Conv(c_out, (k, k), padding=padding)
+    params = ref.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.map(jnp.shape, ours.init(jax.random.PRNGKey(1), x)) == jax.tree.map(jnp.shape, params)
+    np.testing.assert_allclose(ours.apply(params, x), ref.apply(params, x), rtol=1e-5, atol=1e-5)
+    loss = lambda m: (lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))))
+    got = jax.grad(loss(ours), argnums=(0, 1))(params, x)
+    want = jax.grad(loss(ref), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_remat_changes_no_value_and_no_gradient():
+    """``remat`` only trades memory for a recomputation: the sequence features and their
+    parameter gradients are the same numbers."""
+    plain = SeparModel(make_config("tiny", fov=FOV))
+    remat = SeparModel(make_config("tiny", fov=FOV, remat=True))
+    obs = jnp.asarray(binary_obs(7, (T, B, N)))
+    reset = jnp.zeros((T, B, N), bool).at[0].set(True)
+    carry = random_carry(8)
+
+    def loss(model):
+        return lambda p: jnp.sum(jnp.tanh(model.features_sequence(p, obs, carry, reset).z))
+
+    np.testing.assert_allclose(loss(remat)(PARAMS), loss(plain)(PARAMS), rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(jax.grad(loss(remat))(PARAMS)), jax.tree.leaves(jax.grad(loss(plain))(PARAMS))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

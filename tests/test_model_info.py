@@ -162,3 +162,48 @@ def test_model_info_text(capsys):
 def test_model_info_bad_input(argv, match):
     with pytest.raises(InputError, match=match):
         run_cli(argv)
+
+
+def test_training_memory_estimate_by_part():
+    """Known structure of the estimate: the rollout buffer is linear in B x T x N, the
+    activations in the minibatch size, remat removes the CNN activations but the observations,
+    and the attention term makes activations per agent-step grow with N."""
+    from separ_jax.model.memory import cnn_activation_words, per_agent_step_words, training_memory
+
+    cfg = make_config("tiny", fov=11)
+    base = training_memory(cfg, agents=64, num_envs=8, rollout_steps=32, minibatches=2, num_params=1000)
+    double = training_memory(cfg, agents=64, num_envs=16, rollout_steps=32, minibatches=2, num_params=1000)
+    assert double["rollout_buffer_gb"] == pytest.approx(2 * base["rollout_buffer_gb"])
+    assert double["minibatch_activations_gb"] == pytest.approx(2 * base["minibatch_activations_gb"])
+    halves = training_memory(cfg, agents=64, num_envs=8, rollout_steps=32, minibatches=4, num_params=1000)
+    assert halves["minibatch_activations_gb"] == pytest.approx(base["minibatch_activations_gb"] / 2)
+    # bfloat16 observation (13 x 11 x 11 x 2 bytes) + 18 words per stored agent-step.
+    assert base["rollout_buffer_gb"] == pytest.approx(64 * 8 * 32 * (13 * 121 * 2 + 72) / 1e9)
+    assert cnn_activation_words(cfg, remat=True) == 13 * 121
+    assert cnn_activation_words(cfg, remat=False) > 5 * cnn_activation_words(cfg, remat=True)
+    assert per_agent_step_words(cfg, 512, False) - per_agent_step_words(cfg, 64, False) == (
+        cfg.n_heads * (512 - 64) * (cfg.n_encoder_blocks + 2 * 2 * cfg.n_decoder_blocks))
+    assert base["train_memory_gb"] == pytest.approx(sum(
+        base[k] for k in ("rollout_buffer_gb", "minibatch_activations_gb", "parameters_gb", "runtime_gb")))
+
+
+def test_model_info_reports_training_memory(capsys):
+    argv = ["--preset", "tiny", "--agents", "512", "--batch", "8", "--steps", "32", "--json"]
+    assert run_cli(argv) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["train_memory"]["agents"] == 512 and info["train_memory"]["batch"] == 8
+    assert 0 < info["train_memory_gb"] < 8.0  # tiny at N = 512 must fit the 8 GB goal
+    assert run_cli(argv + ["--remat"]) == 0
+    assert json.loads(capsys.readouterr().out)["train_memory_gb"] < info["train_memory_gb"]
+    assert run_cli(["--preset", "tiny", "--agents", "64"]) == 0
+    assert "training memory (estimate) at N = 64, B = 8, T = 32" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--batch", "0"], "--batch"),
+    (["--steps", "0"], "--steps"),
+    (["--batch", "6", "--minibatches", "4"], "must divide --batch 6"),
+])
+def test_model_info_bad_memory_arguments(argv, match):
+    with pytest.raises(InputError, match=match):
+        run_cli(argv)

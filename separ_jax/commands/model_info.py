@@ -32,20 +32,41 @@ def register(subparsers) -> None:
                    help=ranged_help("field of view m, odd", *FOV_RANGE, "the preset's"))
     p.add_argument("--agents", type=int, default=64, metavar="N",
                    help=ranged_help("agents N used for the attention FLOPs", *RANGES["agents"], 64))
+    p.add_argument("--batch", type=int, default=8, metavar="B",
+                   help=ranged_help("parallel environments B of the training-memory estimate", *RANGES["batch"], 8))
+    p.add_argument("--steps", type=int, default=32, metavar="T",
+                   help=ranged_help("rollout steps T per iteration of the training-memory estimate",
+                                    *RANGES["steps"], 32))
+    p.add_argument("--minibatches", type=int, default=2, metavar="K",
+                   help="PPO minibatches (over environments; must divide B; default: 2)")
+    p.add_argument("--remat", action="store_true",
+                   help="estimate with the CNN rematerialised in the backward pass (model.remat)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(run=run)
 
 
-def model_info(preset: str, fov: int | None, agents: int) -> dict:
-    """The report as a dict (raises :class:`env.errors.InputError` on bad input)."""
+def model_info(preset: str, fov: int | None, agents: int, batch: int = 8, steps: int = 32,
+               minibatches: int = 2, remat: bool = False) -> dict:
+    """The report as a dict (raises :class:`env.errors.InputError` on bad input).
+
+    ``train_memory_gb`` (and its parts under ``train_memory``) is the estimated peak memory of
+    one training iteration with N = ``agents``, B = ``batch`` environments, T = ``steps`` rollout
+    steps and ``minibatches`` PPO minibatches (:func:`separ_jax.model.memory.training_memory`).
+    """
     import dataclasses
 
     import jax
 
     from env.errors import InputError
     from separ_jax.model import SeparModel, flops_per_agent_step, make_config, param_counts
+    from separ_jax.model.memory import training_memory
 
     check_count("--agents", agents, *RANGES["agents"])
+    check_count("--batch", batch, *RANGES["batch"])
+    check_count("--steps", steps, *RANGES["steps"])
+    check_count("--minibatches", minibatches, 1, batch)
+    if batch % minibatches:
+        raise InputError(f"--minibatches {minibatches}: must divide --batch {batch}")
     if fov is not None and not fov % 2:
         raise InputError(f"--fov: must be an odd integer in {FOV_RANGE[0]}..{FOV_RANGE[1]}, got {fov}")
     if fov is not None:
@@ -55,6 +76,8 @@ def model_info(preset: str, fov: int | None, agents: int) -> dict:
     shapes = jax.eval_shape(model.init, jax.random.PRNGKey(0))
     params = param_counts(shapes)
     flops = flops_per_agent_step(cfg, agents)
+    memory = training_memory(cfg, agents=agents, num_envs=batch, rollout_steps=steps,
+                             minibatches=minibatches, remat=remat, num_params=params["total"])
     return {
         "preset": preset,
         "config": dataclasses.asdict(cfg),
@@ -68,6 +91,9 @@ def model_info(preset: str, fov: int | None, agents: int) -> dict:
             "decoder_cached_executed": flops.decoder_cached_executed,
             "decoder_full_recompute_executed": flops.decoder_full_recompute_executed,
         },
+        "train_memory_gb": memory["train_memory_gb"],
+        "train_memory": {"agents": agents, "batch": batch, "steps": steps, "minibatches": minibatches,
+                         "remat": remat, **memory},
     }
 
 
@@ -79,7 +105,8 @@ def _fmt(x: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    info = model_info(args.preset, args.fov, args.agents)
+    info = model_info(args.preset, args.fov, args.agents, args.batch, args.steps, args.minibatches,
+                      args.remat)
     if args.json:
         print(json.dumps(info))
         return 0
@@ -95,4 +122,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"decoder as executed per agent-step: KV-cached scan "
           f"{_fmt(fl['decoder_cached_executed'])} (N masked cache slots), full recompute "
           f"{_fmt(fl['decoder_full_recompute_executed'])} (N decoder passes per joint action)")
+    mem = info["train_memory"]
+    print(f"training memory (estimate) at N = {mem['agents']}, B = {mem['batch']}, T = {mem['steps']}, "
+          f"{mem['minibatches']} minibatches{', CNN rematerialised' if mem['remat'] else ''}: "
+          f"{mem['train_memory_gb']:.2f} GB (rollout buffer {mem['rollout_buffer_gb']:.2f}, "
+          f"minibatch activations {mem['minibatch_activations_gb']:.2f}, parameters + Adam "
+          f"{mem['parameters_gb']:.3f}, runtime {mem['runtime_gb']:.1f})")
     return 0

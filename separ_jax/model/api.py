@@ -108,7 +108,10 @@ class SeparModel:
         # The CNN does not depend on the carry: run it once over all T steps (one big batched
         # conv, also in the backward pass) and scan only the LSTM. Per-step convs inside the
         # scan are several times slower on CPU, mostly in the gradient.
-        u = self.network.apply(params, obs, method=SeparNetwork.embed)  # [T, B, N, F]
+        embed = lambda p, o: self.network.apply(p, o, method=SeparNetwork.embed)
+        if self.config.remat:  # keep only the observations for the backward pass
+            embed = jax.checkpoint(embed)
+        u = embed(params, obs)  # [T, B, N, F]
 
         def body(c, xs):
             u_t, r = xs

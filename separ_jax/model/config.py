@@ -60,6 +60,9 @@ class ModelConfig:
       shield: the decoding shield (SPEC §5): moves into obstacles, into cells claimed by
         predecessors and swaps with predecessors are masked in decoding and in the
         teacher-forced pass alike. Needs the agents' grid positions.
+      remat: rematerialise the CNN of the feature extractor in the backward pass of
+        :meth:`SeparModel.features_sequence` (``jax.checkpoint``): identical values and
+        gradients, less memory, one more CNN forward per gradient.
     """
 
     fov: int = 11
@@ -77,6 +80,7 @@ class ModelConfig:
     bind: bool = False
     bind_window: int = 2
     shield: bool = False
+    remat: bool = False
 
     def __post_init__(self):
         validate_config(self)
@@ -114,7 +118,7 @@ def validate_config(cfg: ModelConfig) -> None:
         value = getattr(cfg, name)
         if not isinstance(value, int) or value < 1:
             raise InputError(f"model {name}={value!r}: must be a positive integer")
-    for name in ("bind", "shield"):
+    for name in ("bind", "shield", "remat"):
         if not isinstance(getattr(cfg, name), bool):
             raise InputError(f"model {name}={getattr(cfg, name)!r}: must be true or false")
     if not isinstance(cfg.bind_window, int) or isinstance(cfg.bind_window, bool) or not 0 <= cfg.bind_window <= 8:

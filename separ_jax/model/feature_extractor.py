@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from separ_jax.model.config import ModelConfig
-from separ_jax.model.layers import RELU_GAIN, MatmulConv, dense, orthogonal
+from separ_jax.model.layers import RELU_GAIN, Conv, dense, orthogonal
 from separ_jax.model.types import LSTMCarry
 
 
@@ -36,8 +36,8 @@ class FeatureExtractor(nn.Module):
         cfg = self.config
         c1, c2 = cfg.conv_channels
 
-        def conv(ch: int, k: int, padding: str, name: str) -> MatmulConv:
-            return MatmulConv(ch, k, padding=padding, kernel_init=orthogonal(RELU_GAIN),
+        def conv(ch: int, k: int, padding: str, name: str) -> Conv:
+            return Conv(ch, k, padding=padding, kernel_init=orthogonal(RELU_GAIN),
                               bias_init=nn.initializers.zeros, name=name)
 
         self.block1 = [conv(c1, 3, "SAME", f"vgg1_conv{i}") for i in range(3)]

@@ -8,6 +8,7 @@ residual branches nearly silent and its policy nearly uniform.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Callable
 
@@ -73,15 +74,78 @@ class Head(nn.Module):
         return dense(self.out, self.out_gain, name="fc2")(x)
 
 
-class MatmulConv(nn.Module):
-    """A stride-1 k x k convolution computed as shifted views + one matrix multiply.
+def _conv_forward(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
+    """Stride-1 ``x [B, H, W, C_in]`` * ``kernel [k, k, C_in, C_out]`` (channels-last)."""
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), padding,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
-    Same parameters as ``nn.Conv`` (``kernel [k, k, C_in, C_out]``, ``bias [C_out]``) and the
-    same result (``SAME`` or ``VALID`` padding, channels-last). Why not ``nn.Conv``: XLA:CPU
-    runs a convolution's gradient inside a ``lax.scan``/``while`` body several times slower
-    than in straight-line code (measured 5.8x on a 6-conv stack, 40x on the feature extractor),
-    and training runs its updates inside scans; the matmul form has no such cliff and is as
-    fast as ``nn.Conv`` at top level. The views cost k*k copies of the (small) input.
+
+def _same_pads(k: int) -> tuple[int, int]:
+    lo = (k - 1) // 2
+    return lo, k - 1 - lo
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
+    """Stride-1 2-D convolution with a backward pass that stays fast inside loops.
+
+    Args:
+      x: ``[B, H, W, C_in]`` float32 (channels-last).
+      kernel: ``[k, k, C_in, C_out]`` (HWIO, ``nn.Conv``'s layout).
+      padding: ``"SAME"`` or ``"VALID"`` (static).
+    Returns:
+      ``[B, H', W', C_out]`` (``H' = H`` for SAME, ``H - k + 1`` for VALID), the same numbers
+      as ``nn.Conv`` without bias.
+
+    Why a custom VJP: XLA:CPU runs a convolution's *weight gradient* (a convolution that
+    contracts over the batch) inside a ``lax.scan``/``while`` body 10-30x slower than the
+    forward convolution (measured on the tiny feature extractor: 3.8 s vs 0.07 s per 1024
+    observations), and training runs its updates inside scans. Here the forward pass is XLA's
+    own convolution; the backward pass is ``dx`` = a forward convolution of the cotangent with
+    the flipped kernel and ``dkernel`` = ``k*k`` matrix products of shifted views of ``x`` with
+    the cotangent — both straight-line work with no slow path (benchmarks/RESULTS.md, issue 12).
+    """
+    return _conv_forward(x, kernel, padding)
+
+
+def _conv2d_fwd(x, kernel, padding):
+    return _conv_forward(x, kernel, padding), (x, kernel)
+
+
+def _conv2d_bwd(padding, residuals, g):
+    x, kernel = residuals
+    k = kernel.shape[0]
+    h_out, w_out = g.shape[1], g.shape[2]
+    if padding == "SAME":
+        lo, hi = _same_pads(k)
+        xp = jnp.pad(x, ((0, 0), (lo, hi), (lo, hi), (0, 0)))
+        # dx of a SAME conv: a SAME-sized conv of g with the flipped kernel (pads swapped).
+        dx = jax.lax.conv_general_dilated(
+            g, jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2), (1, 1), ((hi, lo), (hi, lo)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    else:
+        xp = x
+        dx = jax.lax.conv_general_dilated(
+            g, jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2), (1, 1), ((k - 1, k - 1), (k - 1, k - 1)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    c_in, c_out = x.shape[-1], g.shape[-1]
+    g_flat = g.reshape(-1, c_out)
+    dk = jnp.stack([
+        xp[:, dy:dy + h_out, dx_:dx_ + w_out, :].reshape(-1, c_in).T @ g_flat
+        for dy in range(k) for dx_ in range(k)
+    ]).reshape(k, k, c_in, c_out)
+    return dx, dk
+
+
+conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+class Conv(nn.Module):
+    """A stride-1 k x k convolution layer (:func:`conv2d` + bias), a drop-in for ``nn.Conv``.
+
+    Same parameters as ``nn.Conv`` (``kernel [k, k, C_in, C_out]``, ``bias [C_out]``), the same
+    result (``SAME`` or ``VALID`` padding, channels-last), a backward pass without XLA:CPU's
+    slow in-loop convolution gradient (see :func:`conv2d`).
     """
 
     features: int
@@ -93,16 +157,9 @@ class MatmulConv(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """``x [B, H, W, C_in]`` -> ``[B, H', W', C_out]`` (H' = H for SAME, H - k + 1 for VALID)."""
-        k = self.kernel_size
-        c_in = x.shape[-1]
-        kernel = self.param("kernel", self.kernel_init, (k, k, c_in, self.features))
-        bias = self.param("bias", self.bias_init, (self.features,))
-        if self.padding == "SAME":
-            lo = (k - 1) // 2
-            x = jnp.pad(x, ((0, 0), (lo, k - 1 - lo), (lo, k - 1 - lo), (0, 0)))
-        elif self.padding != "VALID":
+        if self.padding not in ("SAME", "VALID"):
             raise ValueError(f"padding must be SAME or VALID, got {self.padding!r}")
-        h, w = x.shape[1] - k + 1, x.shape[2] - k + 1
-        views = [x[:, dy:dy + h, dx:dx + w, :] for dy in range(k) for dx in range(k)]
-        patches = jnp.concatenate(views, axis=-1)  # [B, H', W', k*k*C_in] in (dy, dx, c) order
-        return patches @ kernel.reshape(k * k * c_in, self.features) + bias
+        k = self.kernel_size
+        kernel = self.param("kernel", self.kernel_init, (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", self.bias_init, (self.features,))
+        return conv2d(x, kernel, self.padding) + bias

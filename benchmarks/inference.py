@@ -1,0 +1,145 @@
+"""Inference cost per environment-step vs number of agents: the SePar policy beside PIBT.
+
+For each N this resets ``--batch`` MAPD instances on ``--map`` (the same instances for both
+policies, :func:`env.rollout.reset_episodes`) and times one decision of
+
+  * SePar: :class:`separ_jax.policy.SeparPolicy` greedy, with the training default's decoding
+    order (``commit``: PIBT's commit order, so one PIBT plan is part of SePar's decision), the
+    network (CNN + LSTM + encoder) and cached autoregressive decoding with the bound tokens and
+    the shield — everything but the observation, which is timed on its own;
+  * PIBT: :class:`experts.policies.PIBTPolicy` (one plan per environment).
+
+Each timed call is jitted, excluded from timing on its first (compiling) run and ended by
+``block_until_ready``; the median of ``--repeats`` runs divided by ``--batch`` is the
+per-environment-step figure. The parameters are a fresh initialisation (the cost does not depend
+on their values). Reported per N: ``separ_ms_per_env_step``, ``pibt_ms_per_env_step``,
+``observe_ms_per_env_step`` and the ratio SePar / PIBT, and the exponent k of a least-squares
+fit ``time ∝ N^k`` over the N given. Goal (issue 12): SePar <= 3 ms per environment-step at
+128 agents on the 2-core CPU; the paper presents its per-step time as linear in N.
+
+    python benchmarks/inference.py [--agents 32 64 128 256 512] [--batch 1] [--preset tiny]
+                                   [--map warehouse_small] [--repeats 11] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+from machine_info import describe, machine
+
+
+def _median_ms(fn, args, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn(*args))  # compile + first run, excluded
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _fit_exponent(ns: list[int], ms: list[float]) -> float | None:
+    import numpy as np
+
+    if len(ns) < 2:
+        return None
+    return float(np.polyfit(np.log(ns), np.log(ms), 1)[0])
+
+
+def measure(agents: int, batch: int, preset: str, map_name: str, order: str, repeats: int) -> dict:
+    """One row: ms per environment-step of SePar, PIBT and the observation at N = ``agents``."""
+    import jax
+
+    from env.environment import Environment
+    from env.map_specs import load_map
+    from env.observation import make_observation_tables, observe_batch
+    from env.rollout import reset_episodes
+    from env.types import EnvConfig
+    from experts.policies import PIBTPolicy
+    from separ_jax.config import ModelSettings
+    from separ_jax.model.api import SeparModel
+    from separ_jax.policy import SeparPolicy
+
+    fov = 11
+    env = Environment(load_map(map_name), EnvConfig(num_agents=agents, task="mapd"))
+    tables = make_observation_tables(env)
+    model = SeparModel(ModelSettings(preset=preset).model_config(fov))
+    params = model.init(jax.random.PRNGKey(0), agents)
+    separ = SeparPolicy(model, agents, fov, order=order, mode="greedy")
+    pibt_policy = PIBTPolicy(agents)
+    keys = jax.random.split(jax.random.PRNGKey(agents), batch)
+    start, _ = reset_episodes(env, separ, keys, env.params)
+    pibt_state = pibt_policy.init(keys)
+    step_keys = jax.random.split(jax.random.PRNGKey(1), 2)
+
+    observe = jax.jit(lambda ep, s: observe_batch(ep, s, tables, fov))
+    obs = observe(env.params, start.env)
+    separ_act = jax.jit(lambda p, ep, s, o, ps: separ.act(p, ep, s, o, ps, step_keys)[0])
+    pibt_act = jax.jit(lambda ep, s, ps: pibt_policy.act(None, ep, s, None, ps, step_keys)[0])
+    separ_ms = _median_ms(separ_act, (params, env.params, start.env, obs, start.policy), repeats) / batch
+    pibt_ms = _median_ms(pibt_act, (env.params, start.env, pibt_state), repeats) / batch
+    observe_ms = _median_ms(observe, (env.params, start.env), repeats) / batch
+    return {"agents": agents, "batch": batch, "preset": preset, "map": map_name, "order": order,
+            "separ_ms_per_env_step": separ_ms, "pibt_ms_per_env_step": pibt_ms,
+            "observe_ms_per_env_step": observe_ms, "separ_over_pibt": separ_ms / pibt_ms}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--agents", type=int, nargs="+", default=[32, 64, 128, 256, 512], metavar="N")
+    ap.add_argument("--batch", type=int, default=1, help="environments decided together (B)")
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--map", default="warehouse_small")
+    ap.add_argument("--order", default="commit", help="SePar's decoding order (default: commit)")
+    ap.add_argument("--repeats", type=int, default=11)
+    ap.add_argument("--json", action="store_true", help="print one JSON object only")
+    a = ap.parse_args(argv)
+    if a.batch < 1 or a.repeats < 1 or any(n < 1 for n in a.agents):
+        print("inference: error: --agents, --batch and --repeats must be positive", file=sys.stderr)
+        return 2
+    from env.errors import InputError
+
+    log = (lambda *_: None) if a.json else print
+    m = machine()
+    log(f"machine: {describe(m)}; B={a.batch}, median of {a.repeats} runs, compile excluded")
+    rows = []
+    try:
+        for n in a.agents:
+            r = measure(n, a.batch, a.preset, a.map, a.order, a.repeats)
+            rows.append(r)
+            log(f"  N={n:4d}  SePar {r['separ_ms_per_env_step']:8.2f} ms  PIBT {r['pibt_ms_per_env_step']:7.3f} ms  "
+                f"observe {r['observe_ms_per_env_step']:7.3f} ms  SePar/PIBT x{r['separ_over_pibt']:.0f}")
+    except (InputError, ValueError) as e:
+        print(f"inference: error: {e}", file=sys.stderr)
+        return 2
+    ns = [r["agents"] for r in rows]
+    fits = {"k_separ": _fit_exponent(ns, [r["separ_ms_per_env_step"] for r in rows]),
+            "k_pibt": _fit_exponent(ns, [r["pibt_ms_per_env_step"] for r in rows])}
+    at128 = [r for r in rows if r["agents"] == 128]
+    goals = {"separ_le_3ms_at_128": at128[0]["separ_ms_per_env_step"] <= 3.0} if at128 else {}
+    report = {"machine": m, "rows": rows, "fits": fits, "goals": goals}
+    if a.json:
+        print(json.dumps(report))
+        return 0
+    print()
+    print("| N | SePar ms / env-step | PIBT ms / env-step | observation ms | SePar / PIBT |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['agents']} | {r['separ_ms_per_env_step']:.2f} | {r['pibt_ms_per_env_step']:.3f} | "
+              f"{r['observe_ms_per_env_step']:.3f} | {r['separ_over_pibt']:.0f}x |")
+    k = {name: ("n/a" if v is None else f"{v:.2f}") for name, v in fits.items()}
+    print(f"\nfit time ∝ N^k over N = {ns}: SePar k = {k['k_separ']}, PIBT k = {k['k_pibt']}")
+    print("goals:", json.dumps(goals))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    sys.exit(main())
