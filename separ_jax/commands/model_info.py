@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     mem = info["train_memory"]
     print(f"training memory (estimate) at N = {mem['agents']}, B = {mem['batch']}, T = {mem['steps']}, "
           f"{mem['minibatches']} minibatches{', CNN rematerialised' if mem['remat'] else ''}: "
-          f"{mem['train_memory_gb']:.2f} GB (rollout buffer {mem['rollout_buffer_gb']:.2f}, "
-          f"minibatch activations {mem['minibatch_activations_gb']:.2f}, parameters + Adam "
-          f"{mem['parameters_gb']:.3f}, runtime {mem['runtime_gb']:.1f})")
+          f"{mem['train_memory_gb']:.2f} GB = runtime {mem['runtime_gb']:.1f} + {mem['slack']:.1f} x counted "
+          f"(rollout buffer {mem['rollout_buffer_gb']:.2f} + minibatch activations "
+          f"{mem['minibatch_activations_gb']:.2f}) + parameters and Adam {mem['parameters_gb']:.3f}")
     return 0

@@ -16,12 +16,15 @@ backward pass of one PPO minibatch:
   labels), plus the attention weights, ``heads x N`` per agent-step for each attention of the
   encoder and the decoder passes (this is the O(N^2) term);
 * **parameters** — parameters, gradients and Adam's two moments (4 copies, float32);
-* **runtime** — the Python process with jax, flax and optax imported and a compiled training
-  program (``RUNTIME_GB``, measured on the CPU machine of ``benchmarks/RESULTS.md``).
+* **runtime** — the Python process with jax, flax and optax imported and its compiled
+  programs (``RUNTIME_GB``).
+
+The total is ``runtime + MEASURED_SLACK x (buffer + activations) + parameters``: the counted
+bytes times the measured ratio of peak RSS to them (see :data:`MEASURED_SLACK`).
 
 ``benchmarks/train_throughput.py`` prints the estimate beside the measured peak RSS of each
-row; the two agree within the slack recorded there. The estimate ignores XLA's temporary
-buffers of fused ops and allocator fragmentation (which the measured slack absorbs) and the
+row. The counting ignores XLA's temporary
+buffers of fused ops and allocator fragmentation (which :data:`MEASURED_SLACK` absorbs) and the
 expert stream of ``loss.bc_source = expert | both`` (double the rollout buffer and the
 activations).
 """
@@ -31,9 +34,17 @@ from __future__ import annotations
 from separ_jax.model.config import ModelConfig
 from separ_jax.model.geometry import num_window_features
 
-RUNTIME_GB = 0.6
-"""Resident memory of the Python process with the training program compiled, before any
-batch-sized array (measured: ``benchmarks/train_throughput.py``, tiny, 8 agents)."""
+RUNTIME_GB = 1.5
+"""Resident memory of the process with its compiled programs, before any batch-sized array."""
+
+MEASURED_SLACK = 4.0
+"""Measured peak RSS / counted bytes of the batch-sized parts (rollout buffer + activations).
+
+Calibrated on ``benchmarks/train_throughput.py`` (tiny, N = 8 and N = 64, benchmarks/RESULTS.md
+"Speed and memory, part 1"): 1.78 GB and 3.43 GB measured against 0.06 GB and 0.47 GB counted
+give ``RSS = 1.5 GB + 4.0 x counted``. The factor is XLA's temporaries (the update's gathered
+minibatch copies, the shield's ``[B, N, A, 4]`` gathers, fused intermediates) and allocator
+slack that the counting leaves out; two loaded points, so read the estimate as +-30%."""
 
 TRANSITION_WORDS = 18
 """Four-byte words per agent-step of a stored transition besides the observation."""
@@ -79,7 +90,8 @@ def training_memory(cfg: ModelConfig, agents: int, num_envs: int, rollout_steps:
       num_params: parameter count (default: computed from ``cfg`` with ``jax.eval_shape``).
     Returns:
       ``{"train_memory_gb", "rollout_buffer_gb", "minibatch_activations_gb", "parameters_gb",
-      "runtime_gb", "agent_steps", "minibatch_agent_steps"}``.
+      "runtime_gb", "slack", "agent_steps", "minibatch_agent_steps"}`` (the parts are the counted
+      bytes, the total includes :data:`MEASURED_SLACK`).
     """
     if num_params is None:
         import jax
@@ -101,5 +113,6 @@ def training_memory(cfg: ModelConfig, agents: int, num_envs: int, rollout_steps:
         "parameters_gb": params / 1e9,
         "runtime_gb": RUNTIME_GB,
     }
-    return {"train_memory_gb": sum(parts.values()), **parts, "agent_steps": steps,
+    total = RUNTIME_GB + MEASURED_SLACK * (buffer + activations) / 1e9 + params / 1e9
+    return {"train_memory_gb": total, **parts, "slack": MEASURED_SLACK, "agent_steps": steps,
             "minibatch_agent_steps": mb_steps}
