@@ -136,10 +136,15 @@ def on_writer(fn, what: str = "the run"):
     RuntimeError, naming process 0), so no process is left waiting for the others. On one
     process: ``fn()``.
     """
+    return _agreed(fn, is_writer(), what)
+
+
+def _agreed(fn, run_here: bool, what: str):
+    """``fn()`` where ``run_here`` (else None), then every process raises if any did."""
     if not active():
         return fn()
     result, error = None, None
-    if is_writer():
+    if run_here:
         try:
             result = fn()
         except Exception as e:
@@ -154,15 +159,7 @@ def everywhere(fn, what: str = "the run"):
     For steps that are the same everywhere but read a host's own files (a ``--config`` TOML, a
     map file). On one process: ``fn()``.
     """
-    if not active():
-        return fn()
-    result, error = None, None
-    try:
-        result = fn()
-    except Exception as e:
-        error = e
-    _raise_agreed(_all_flags(_code(error)), error, what)
-    return result
+    return _agreed(fn, True, what)
 
 
 def share(tree):

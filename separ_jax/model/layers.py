@@ -119,15 +119,11 @@ def _conv2d_bwd(padding, residuals, g):
     if padding == "SAME":
         lo, hi = _same_pads(k)
         xp = jnp.pad(x, ((0, 0), (lo, hi), (lo, hi), (0, 0)))
-        # dx of a SAME conv: a SAME-sized conv of g with the flipped kernel (pads swapped).
-        dx = jax.lax.conv_general_dilated(
-            g, jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2), (1, 1), ((hi, lo), (hi, lo)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        back = (hi, lo)  # dx of a SAME conv: a SAME-sized conv of g, pads swapped
     else:
-        xp = x
-        dx = jax.lax.conv_general_dilated(
-            g, jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2), (1, 1), ((k - 1, k - 1), (k - 1, k - 1)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        xp, back = x, (k - 1, k - 1)  # dx of a VALID conv: a full conv of g
+    dx = jax.lax.conv_general_dilated(g, jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2), (1, 1),
+                                      (back, back), dimension_numbers=("NHWC", "HWIO", "NHWC"))
     c_in, c_out = x.shape[-1], g.shape[-1]
     g_flat = g.reshape(-1, c_out)
     dk = jnp.stack([
