@@ -67,13 +67,16 @@ def _timed(run, *args, steps: int) -> dict:
 
 def compare_with_expert(config: TrainConfig, params, grid_map: GridMap | None = None, agents: int | None = None,
                         steps: int | None = None, episodes: int = 4, seed: int = 0, task: str | None = None,
-                        collision: str | None = None, max_goal_cells: int | None = None) -> dict:
-    """The policy (greedy and sampled) and the PIBT expert on the same instances.
+                        collision: str | None = None, max_goal_cells: int | None = None,
+                        sampled: bool = True) -> dict:
+    """The policy (greedy and, with ``sampled``, sampled) and the PIBT expert on the same instances.
 
     Instances are the ``episodes`` keys of ``seed`` (:func:`env.rollout.reset_episodes`).
     Defaults: the training map, agent count, episode length, task, collision rule and goal-set
     bound (``max_goal_cells``, where :class:`env.types.EnvConfig` has it). Returns
     ``{"greedy": metrics, "sampled": metrics, "expert": metrics, "fraction_of_expert": x}``
+    (no ``"sampled"`` entry with ``sampled=False``: the end-of-training report of ``separ train``
+    skips it, saving one compile, ~15 s of the CPU demo)
     where metrics hold ``throughput, deliveries_per_step, collisions, ms_per_step`` (episode
     means) and x = greedy throughput / expert throughput.
     """
@@ -87,11 +90,12 @@ def compare_with_expert(config: TrainConfig, params, grid_map: GridMap | None = 
     env = Environment(grid_map, env_cfg)
     tables = make_observation_tables(env)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    report = {
-        "greedy": _timed(policy_rollout(config, env, True), params, env.params, tables, keys, steps=env_cfg.max_steps),
-        "sampled": _timed(policy_rollout(config, env, False), params, env.params, tables, keys, steps=env_cfg.max_steps),
-        "expert": _timed(expert_rollout(env), env.params, keys, steps=env_cfg.max_steps),
-    }
+    report = {"greedy": _timed(policy_rollout(config, env, True), params, env.params, tables, keys,
+                               steps=env_cfg.max_steps)}
+    if sampled:
+        report["sampled"] = _timed(policy_rollout(config, env, False), params, env.params, tables, keys,
+                                   steps=env_cfg.max_steps)
+    report["expert"] = _timed(expert_rollout(env), env.params, keys, steps=env_cfg.max_steps)
     expert_tp = report["expert"]["throughput"]
     report["fraction_of_expert"] = report["greedy"]["throughput"] / expert_tp if expert_tp > 0 else 0.0
     report["instances"] = {"map": grid_map.name, "agents": env_cfg.num_agents, "steps": env_cfg.max_steps,

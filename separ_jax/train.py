@@ -127,8 +127,19 @@ def bc_weight_at(config: TrainConfig, iteration: jax.Array) -> jax.Array:
     return jnp.float32(loss.bc_weight + frac * (loss.bc_weight_final - loss.bc_weight))
 
 
+def _all_finite(loss: jax.Array, tree) -> jax.Array:
+    """``[]`` bool: ``loss`` and every leaf of ``tree`` are finite."""
+    return jnp.all(jnp.stack([jnp.isfinite(loss)] + [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+
+
 def _where_finite(finite: jax.Array, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+    """``new`` if ``finite`` else ``old`` (whole pytrees).
+
+    A ``lax.cond`` rather than a ``where`` per leaf: with selects, XLA fuses the whole
+    and-reduction behind ``finite`` into the select of every parameter and optimiser leaf
+    (~20k duplicated ops in the update program, tens of seconds of compile for nothing).
+    """
+    return jax.lax.cond(finite, lambda: new, lambda: old)
 
 
 class Trainer:
@@ -266,9 +277,9 @@ class Trainer:
                 (loss, stats), grads = grad_fn(params, batch, bc_weight, obstacles)
                 updates, new_opt = self.optimizer.update(grads, opt_state, params)
                 new_params = optax.apply_updates(params, updates)
-                finite = jnp.isfinite(loss) & jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new_params)]))
-                return (_where_finite(finite, new_params, params), _where_finite(finite, new_opt, opt_state),
-                        bad | ~finite), stats
+                finite = _all_finite(loss, new_params)
+                new_params, new_opt = _where_finite(finite, (new_params, new_opt), (params, opt_state))
+                return (new_params, new_opt, bad | ~finite), stats
 
             return jax.lax.scan(minibatch, carry, perm)
 

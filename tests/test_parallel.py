@@ -67,7 +67,8 @@ SCRIPT = textwrap.dedent(r"""
 
 @pytest.fixture(scope="module")
 def two_device_run(tmp_path_factory):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     tmp = str(tmp_path_factory.mktemp("parallel"))
     proc = subprocess.run([sys.executable, "-c", SCRIPT, tmp], env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]

@@ -91,30 +91,39 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, trai
     train(smoke(), out, trainer, stop_after=1)
     ckpt = os.path.join(out, checkpoint.FILENAME)
     before = open(ckpt, "rb").read()
-    original = trainer.iteration
+    original = trainer.run_chunk
 
-    def poisoned(runner, *args):
-        runner, metrics = original(runner, *args)
-        metrics["nonfinite"] = metrics["nonfinite"] | (runner.iteration >= 2)
-        return runner, metrics
+    def poisoned(runner, length):
+        # The compiled chunk's own flag, raised from iteration 2 on: what the driver sees when
+        # the program skipped a non-finite update (wrapping the host call reuses the compile).
+        new_runner, metrics = original(runner, length)
+        iterations = int(runner.iteration) + 1 + np.arange(length)
+        return new_runner, dict(metrics, nonfinite=np.asarray(metrics["nonfinite"]) | (iterations >= 2))
 
-    # On the shared trainer, undone after the test; a fresh function object, because jit would
-    # otherwise reuse the compiled, unpoisoned chunk.
-    monkeypatch.setattr(trainer, "iteration", poisoned)
-    monkeypatch.setattr(trainer, "_chunk", jax.jit(lambda *a: trainer._run_chunk(*a), static_argnums=3))
+    monkeypatch.setattr(trainer, "run_chunk", poisoned)
     with pytest.raises(NonFiniteLoss, match="iteration 2"):
         train(smoke(), out, trainer, resume=True)
     assert open(ckpt, "rb").read() == before
     assert [r["iteration"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
 
 
-def test_real_non_finite_updates_are_refused(tmp_path):
-    # The config refuses lr=inf, so a huge finite learning rate provokes the real thing (no
-    # monkeypatching): Adam's first step moves every parameter by ~1e30, still finite, and the
-    # next iteration's losses overflow. Training stops there, keeping iteration 1's checkpoint.
+def test_real_non_finite_updates_are_refused(tmp_path, trainer):
+    # No monkeypatching: parameters of ~1e30 (what a huge learning rate leaves after one Adam
+    # step) are finite, but the next iteration's forward pass overflows. The program itself
+    # must skip that update and raise its flag; training stops there, keeping iteration 1's
+    # checkpoint. (Resuming from such a state shares the session's compiled chunk; a config
+    # with lr=1e30 would compile another.)
     out = str(tmp_path / "huge")
+    train(smoke(), out, trainer, stop_after=1)
+    ckpt = os.path.join(out, checkpoint.FILENAME)
+    state, meta = checkpoint.load(ckpt, trainer.init(jax.random.PRNGKey(0)))
+    huge = state.replace(params=jax.tree.map(lambda x: np.asarray(x) * np.float32(1e30) + np.float32(1e30), state.params))
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(huge.params))
+    checkpoint.save(ckpt, huge, meta)
+    before = open(ckpt, "rb").read()
     with pytest.raises(NonFiniteLoss, match="iteration 2"):
-        run_training(smoke("ppo.lr=1e30"), out, log=quiet, progress_stream=open(os.devnull, "w"))
+        train(smoke(), out, trainer, resume=True)
+    assert open(ckpt, "rb").read() == before
     assert checkpoint.read_meta(out)["iteration"] == 1
     assert [r["iteration"] for r in read_metrics(os.path.join(out, "metrics.jsonl"))] == [1]
 

@@ -164,7 +164,8 @@ def _train(args: argparse.Namespace, config, writer: bool = True) -> int:
             # Host copies of the replicated parameters: the evaluation runs on this process's own
             # device. Every process evaluates alike, so all of them end (and shut down) together.
             params = jax.device_get(params)
-        report = compare_with_expert(config, params, episodes=config.eval_episodes, seed=config.seed + 1)
+        report = compare_with_expert(config, params, episodes=config.eval_episodes, seed=config.seed + 1,
+                                     sampled=False)
         if not writer:
             return 0
         from separ_jax.checkpoint import atomic_write_text
