@@ -1,8 +1,8 @@
 """``separ train``: train a SePar policy (PPO + behaviour cloning) into a run directory.
 
 With no arguments (and as the bare ``separ``) it runs the CPU demo (preset ``demo``: MAPD with
-8 agents on ``warehouse_small``, the tiny model, mixed RL + BC, 60 iterations; about 8 minutes on
-a 2-core CPU) into ``runs/demo-<time>`` and ends with the greedy policy against the PIBT expert
+8 agents on ``warehouse_small``, the tiny model, mixed RL + BC, 60 iterations; about 4.5 minutes on
+a 2-core CPU, 98.9% of PIBT) into ``runs/demo-<time>`` and ends with the greedy policy against the PIBT expert
 on the same instances. The config is a preset, then an optional TOML file,
 then ``--set key=value`` overrides with dotted keys (``--set ppo.lr=3e-4 --set env.num_agents=16``);
 ``separ train --print-config`` shows every key (every :class:`env.types.EnvConfig` field is an
