@@ -75,10 +75,10 @@ def compare_with_expert(config: TrainConfig, params, grid_map: GridMap | None = 
     Defaults: the training map, agent count, episode length, task, collision rule and goal-set
     bound (``max_goal_cells``, where :class:`env.types.EnvConfig` has it). Returns
     ``{"greedy": metrics, "sampled": metrics, "expert": metrics, "fraction_of_expert": x}``
-    (no ``"sampled"`` entry with ``sampled=False``: the end-of-training report of ``separ train``
-    skips it, saving one compile, ~15 s of the CPU demo)
     where metrics hold ``throughput, deliveries_per_step, collisions, ms_per_step`` (episode
-    means) and x = greedy throughput / expert throughput.
+    means) and x = greedy throughput / expert throughput. With ``sampled=False`` there is no
+    ``"sampled"`` entry: the end-of-training report of ``separ train`` skips it, saving one
+    compile (~15 s of the CPU demo).
     """
     from env.map_specs import load_map
 

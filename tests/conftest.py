@@ -16,13 +16,6 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_MAPS = REPO.parent / "shared" / "maps"
 
-# Many tests build a Trainer (or a model program) whose XLA program another test already
-# compiled: every Trainer instance jits its own bound methods, so the in-memory jit cache does
-# not see the repeat, but the persistent compilation cache (keyed by the program's HLO, the
-# jax version and the backend) does. Compiling a training program costs about a minute on the
-# 2-core CI machine; loading it from the cache well under a second. The cache lives in the
-# (git-ignored) pytest cache directory, so a second local run starts warm; a fresh clone cold.
-# Subprocesses the tests start (the CLI, multi-host runs) inherit it through the environment.
 # The suite's programs are tiny and run for milliseconds, but compiling them is most of the
 # suite's time: XLA's LLVM optimisation level 0 compiles a training program ~1.6x faster
 # (smoke chunk: 39 s vs 63 s on the 2-core CI machine) and costs nothing the tests measure.
@@ -32,6 +25,14 @@ SHARED_MAPS = REPO.parent / "shared" / "maps"
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
 if FAST_COMPILE_FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
+
+# Many tests build a Trainer (or a model program) whose XLA program another test already
+# compiled: every Trainer instance jits its own bound methods, so the in-memory jit cache does
+# not see the repeat, but the persistent compilation cache (keyed by the program's HLO, the
+# jax version and the backend) does. Compiling a training program costs about a minute on the
+# 2-core CI machine; loading it from the cache well under a second. The cache lives in the
+# (git-ignored) pytest cache directory, so a second local run starts warm; a fresh clone cold.
+# Subprocesses the tests start (the CLI, multi-host runs) inherit it through the environment.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / "jax-compilation"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
