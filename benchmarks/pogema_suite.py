@@ -1,4 +1,4 @@
-"""PIBT on the POGEMA mazes benchmark: one-shot success and sum of costs, lifelong throughput.
+"""PIBT and LaCAM on the POGEMA mazes benchmark: one-shot success and sum of costs, lifelong throughput.
 
 Setting (from the shared POGEMA evaluation data, ``../shared/maps/mazes``): the 128
 ``validation-mazes-seed-XXX`` maps, the scenario of seed 0 of each (explicit starts and goals
@@ -10,6 +10,20 @@ sequences, ``collision_system: soft`` -> ``pogema_soft``), N = 8, 16, 32, 64 age
 All maps of one (task, N) run as one vmapped, jitted rollout (maps padded with obstacles to a
 common size, see :mod:`experts.batching`; this does not change any move).
 
+Planners (``--planner``, one or several; default ``pibt``):
+  * ``pibt``: the one-step expert (:mod:`experts.pibt`) in the rollout;
+    ``seconds_per_instance`` = the rollout's wall clock / maps (PIBT plans at every step).
+  * ``lacam``: :mod:`experts.lacam`, one batched search over all maps (``jax.vmap`` of
+    ``lacam.solve``, compiled ahead and timed alone: ``seconds_per_instance`` = that search's
+    wall clock / maps, ``plan_s`` the whole batch), then the plans are executed in the env by the
+    rollout (:class:`experts.policies.LaCAMPolicy` with ``planning=False``; PIBT where a map has
+    no plan), so every metric is the env's own. The search's horizon is the episode: nodes at
+    depth >= 128 are not expanded (a longer plan could not succeed). Lifelong: the policy
+    replans to the current goals every ``--replan-every`` steps inside the rollout
+    (``seconds_per_instance`` = rollout wall clock / maps). LaCAM rows add ``planner_solved``
+    (fraction of maps with a plan), ``planner_status`` (counts per status), ``iterations_max``,
+    ``nodes_mean``.
+
 Metrics per (task, N), means over maps:
   * one-shot: ``success`` (CSR: every agent on its goal at the end), ``isr`` (fraction of agents
     on their goal at the end), ``soc`` (sum over agents of the step at which each reached its
@@ -19,6 +33,7 @@ Metrics per (task, N), means over maps:
   * ``collisions``: blocked moves summed over all maps (PIBT plans conflict-free: 0).
 
     python benchmarks/pogema_suite.py [--json] [--agents 8 16 32 64] [--maps 128] [--tasks mapf lmapf]
+                                      [--planner pibt lacam] [--lacam-iterations 2000] [--replan-every 16]
 """
 
 from __future__ import annotations
@@ -38,8 +53,9 @@ sys.path.insert(0, str(REPO))
 MAZES = REPO.parent / "shared" / "maps" / "mazes"
 
 
-def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, seed: int = 0) -> dict:
-    """One (task, N) over the maps: a vmapped PIBT rollout and its metrics."""
+def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, seed: int = 0, planner: str = "pibt",
+                lacam_iterations: int = 2000, replan_every: int = 16) -> dict:
+    """One (task, N, planner) over the maps: a vmapped rollout and its metrics."""
     import jax
 
     from env.environment import Environment
@@ -58,19 +74,26 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
     build_s = time.perf_counter() - t0
 
     steps = config.max_steps
-    run = baseline_rollout(envs[0], steps, policy="pibt", params_batched=True)
     keys = jax.random.split(jax.random.key(seed), len(envs))  # only the expert's tie-breaks use it
-    t0 = time.perf_counter()
-    jax.block_until_ready(run(params, keys))
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(run(params, keys))
-    run_s = time.perf_counter() - t0
-    metrics = jax.device_get(jax.vmap(envs[0].metrics)(out.final, params))
+    extra = {}
+    if planner == "pibt":
+        run = baseline_rollout(envs[0], steps, policy="pibt", params_batched=True)
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(params, keys))
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(run(params, keys))
+        run_s = time.perf_counter() - t0
+        final, blocked, seconds = out.final, int(out.blocked.sum()), run_s
+    else:
+        final, blocked, compile_s, run_s, seconds, extra = _run_lacam(envs[0], params, keys, task, steps,
+                                                                       lacam_iterations, replan_every)
+    metrics = jax.device_get(jax.vmap(envs[0].metrics)(final, params))
 
-    row = {"task": task, "agents": n, "maps": len(envs), "steps": steps, "collisions": int(out.blocked.sum()),
+    row = {"task": task, "agents": n, "planner": planner, "maps": len(envs), "steps": steps, "collisions": blocked,
            "build_s": build_s, "compile_s": compile_s, "run_s": run_s,
-           "ms_per_env_step": 1000.0 * run_s / (steps * len(envs))}
+           "seconds_per_instance": seconds / len(envs),
+           "ms_per_env_step": 1000.0 * run_s / (steps * len(envs)), **extra}
     if task == "mapf":
         success = np.asarray(metrics["success"], bool)
         soc = np.asarray(metrics["soc"], np.float64)
@@ -87,6 +110,53 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
     return row
 
 
+def _run_lacam(env, params, keys, task: str, steps: int, iterations: int, replan_every: int):
+    """LaCAM on every map (see the module docstring): ``(final states, blocked moves, compile_s,
+    run_s, planning seconds, extra row fields)``."""
+    import jax
+    import jax.numpy as jnp
+
+    from env.rollout import make_rollout, reset_episodes
+    from experts import lacam
+    from experts.policies import LaCAMPolicy
+
+    cfg = lacam.LaCAMConfig(max_nodes=iterations, max_iterations=iterations, max_length=steps, horizon=steps)
+    one_shot = task == "mapf"
+    policy = LaCAMPolicy(env.num_agents, cfg, replan_every=0 if one_shot else replan_every, planning=not one_shot)
+    start, run_key = jax.jit(lambda p, k: reset_episodes(env, policy, k, p, 0))(params, keys)
+    rollout = jax.jit(make_rollout(env, policy, steps, emit=lambda s: (jnp.sum(s.info.blocked, axis=-1),
+                                                                      s.extras["lacam_status"]), params_axis=0))
+    extra = {}
+    t0 = time.perf_counter()
+    if one_shot:
+        solve = jax.jit(jax.vmap(lacam.solve, in_axes=(0, 0, 0, None)), static_argnums=3)
+        compiled = solve.lower(params, start.env.positions, start.env.goals, cfg).compile()
+        rollout = rollout.lower(None, params, None, start, run_key).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        result = jax.block_until_ready(compiled(params, start.env.positions, start.env.goals))
+        plan_s = time.perf_counter() - t0
+        start = start.replace(policy=policy.with_plans(start.policy, result, start.env.time))
+        t0 = time.perf_counter()
+        final, (blocked, _) = jax.block_until_ready(rollout(None, params, None, start, run_key))
+        run_s = plan_s + time.perf_counter() - t0
+        status = np.asarray(result.status)
+        extra.update(plan_s=plan_s, planner_solved=float((status == lacam.SOLVED).mean()),
+                     planner_status={name: int((status == k).sum()) for k, name in enumerate(lacam.STATUS_NAMES)},
+                     iterations_max=int(np.asarray(result.iterations).max()),
+                     nodes_mean=float(np.asarray(result.nodes).mean()))
+        seconds = plan_s
+    else:
+        rollout = rollout.lower(None, params, None, start, run_key).compile()
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        final, (blocked, status) = jax.block_until_ready(rollout(None, params, None, start, run_key))
+        run_s = seconds = time.perf_counter() - t0
+        status = np.asarray(status)
+        extra.update(replan_every=replan_every, planner_solved=float((status == lacam.SOLVED).mean()))
+    return final.env, int(np.asarray(blocked).sum()), compile_s, run_s, seconds, extra
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -94,7 +164,20 @@ def main(argv=None) -> int:
     p.add_argument("--maps", type=int, default=128, help="how many of the 128 maze maps (the first ones)")
     p.add_argument("--tasks", nargs="+", default=["mapf", "lmapf"], choices=["mapf", "lmapf"])
     p.add_argument("--root", default=str(MAZES), help="directory of the POGEMA mazes files")
+    p.add_argument("--planner", nargs="+", default=["pibt"], choices=["pibt", "lacam"],
+                   help="planners to run, each on every (task, N): pibt (one-step expert) and/or lacam")
+    p.add_argument("--lacam-iterations", type=int, default=2000,
+                   help="LaCAM's iteration (and node) budget per instance (default 2000)")
+    p.add_argument("--replan-every", type=int, default=16, help="lifelong LaCAM: steps between replans (default 16)")
     args = p.parse_args(argv)
+    for name, value, low in (("--lacam-iterations", args.lacam_iterations, 1), ("--replan-every", args.replan_every, 1),
+                             ("--maps", args.maps, 1)):
+        if value < low or (name == "--lacam-iterations" and value >= 2**24):
+            print(f"pogema_suite: error: {name} must be a positive integer below 2^24, got {value}", file=sys.stderr)
+            return 2
+    if min(args.agents) < 1:
+        print(f"pogema_suite: error: --agents must be positive, got {min(args.agents)}", file=sys.stderr)
+        return 2
 
     from env.errors import InputError
 
@@ -104,8 +187,11 @@ def main(argv=None) -> int:
     try:
         for task in args.tasks:
             for n in args.agents:
-                result["rows"].append(run_setting(task, n, names, root))
-                print(f"pogema_suite: done {task} N={n}", file=sys.stderr, flush=True)
+                for planner in args.planner:
+                    result["rows"].append(run_setting(task, n, names, root, planner=planner,
+                                                      lacam_iterations=args.lacam_iterations,
+                                                      replan_every=args.replan_every))
+                    print(f"pogema_suite: done {task} N={n} {planner}", file=sys.stderr, flush=True)
     except InputError as e:
         print(f"pogema_suite: error: {e}", file=sys.stderr)
         return 2
@@ -113,20 +199,24 @@ def main(argv=None) -> int:
         print(json.dumps(result))
         return 0
     print(f"machine: {describe(result['machine'])}")
-    print(f"POGEMA mazes, {len(names)} maps, scenario seed 0, 128 steps, collision pogema_soft, policy PIBT")
+    print(f"POGEMA mazes, {len(names)} maps, scenario seed 0, 128 steps, collision pogema_soft, "
+          f"planners {', '.join(args.planner)}")
     rows = result["rows"]
     one_shot = [r for r in rows if r["task"] == "mapf"]
     if one_shot:
-        print(f"{'one-shot N':>10} {'success':>8} {'ISR':>6} {'SoC':>8} {'SoC(succ)':>10} {'makespan(succ)':>15} {'coll':>5} {'ms/env-step':>12}")
+        print(f"{'one-shot N':>10} {'planner':>7} {'success':>8} {'ISR':>6} {'SoC':>8} {'SoC(succ)':>10} "
+              f"{'makespan(succ)':>15} {'coll':>5} {'s/instance':>11}")
         for r in one_shot:
             fmt = lambda x: f"{x:.1f}" if x is not None else "-"
-            print(f"{r['agents']:>10} {r['success']:>8.3f} {r['isr']:>6.3f} {r['soc']:>8.1f} {fmt(r['soc_success']):>10} "
-                  f"{fmt(r['makespan_success']):>15} {r['collisions']:>5} {r['ms_per_env_step']:>12.4f}")
+            print(f"{r['agents']:>10} {r['planner']:>7} {r['success']:>8.3f} {r['isr']:>6.3f} {r['soc']:>8.1f} "
+                  f"{fmt(r['soc_success']):>10} {fmt(r['makespan_success']):>15} {r['collisions']:>5} "
+                  f"{r['seconds_per_instance']:>11.4f}")
     lifelong = [r for r in rows if r["task"] == "lmapf"]
     if lifelong:
-        print(f"{'lifelong N':>10} {'throughput':>11} {'coll':>5} {'ms/env-step':>12}")
+        print(f"{'lifelong N':>10} {'planner':>7} {'throughput':>11} {'coll':>5} {'s/instance':>11}")
         for r in lifelong:
-            print(f"{r['agents']:>10} {r['throughput']:>11.3f} {r['collisions']:>5} {r['ms_per_env_step']:>12.4f}")
+            print(f"{r['agents']:>10} {r['planner']:>7} {r['throughput']:>11.3f} {r['collisions']:>5} "
+                  f"{r['seconds_per_instance']:>11.4f}")
     return 0
 
 

@@ -396,7 +396,7 @@ def _search_vmap(axis_size, in_batched, keys, here, occupant, order, width):
 
 
 def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: jax.Array, width,
-                unroll: int = _UNROLL) -> tuple[jax.Array, jax.Array, jax.Array]:
+                unroll: int = _UNROLL, fixed: jax.Array | None = None) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The PIBT search (``funcPIBT`` with an explicit stack) for B environments at once.
 
     Args:
@@ -406,6 +406,13 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
       order: ``[B, N]`` int32 agents by decreasing priority.
       width: W, the map width (a scalar; static or traced).
       unroll: search steps per loop iteration (static; a tuning knob).
+      fixed: optional ``[B, N]`` int32 flat cell per agent, ``NIL`` for a free agent: the
+        constrained search of LaCAM's successor generator (:mod:`experts.lacam`). A fixed agent
+        starts planned, its cell reserved (``last`` = the key of that cell, stamp 1), so it is
+        never called nor pushed, and the free agents plan around it exactly as PIBT plans around
+        an agent assigned earlier. A fixed cell must be one of the agent's valid candidates.
+        An environment whose agents are all fixed does no step. ``None`` (the default) is the
+        unconstrained search, unchanged.
     Returns:
       ``(last [B, N] int32 key of each agent's final candidate, or _FAILED if it stays after
       running out of candidates; stamp [B, N] int32 1 + the search step of each agent's final
@@ -545,13 +552,16 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         depth = jnp.where(push, depth + 1, jnp.where(succeeds, 0, jnp.where(fails, depth - 1, depth)))
         return dict(word=word, grid=grid, stack=stack, bottom=bottom, depth=depth, root=root, steps=c["steps"])
 
+    word, root = jnp.zeros((b * n,), jnp.int32), jnp.zeros((b,), jnp.int32)
+    if fixed is not None:
+        word, grid, root = _fix_agents(fixed, keys, here, grid, flat_delta, packed)
     carry = dict(
-        word=jnp.zeros((b * n,), jnp.int32),
+        word=word,
         grid=grid,
         stack=jnp.zeros((b * n,), jnp.int32),
         bottom=jnp.zeros((b,), jnp.int32),
         depth=jnp.zeros((b,), jnp.int32),
-        root=jnp.zeros((b,), jnp.int32),
+        root=root,
         steps=jnp.int32(0),
     )
     carry = jax.lax.while_loop(cond, body, carry)
@@ -561,3 +571,28 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
     return last, word & _STAMP_MASK, carry["steps"]
 
 
+
+
+def _fix_agents(fixed: jax.Array, keys: jax.Array, here: jax.Array, grid: jax.Array, flat_delta: jax.Array,
+                packed: bool) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Initial ``(word [B*N], grid [B*H*W], root [B])`` of a search with fixed agents (see
+    :func:`_search_loop`'s ``fixed``)."""
+    b, n = fixed.shape
+    hw = grid.shape[0] // b
+    is_fixed = fixed != NIL
+    # The key of the fixed cell among the agent's candidates (keys are unique per agent).
+    cand = here[..., None] + flat_delta  # [B, N, 5]
+    match = (cand == fixed[..., None]) & (keys != INVALID_KEY)
+    fixed_key = jnp.min(jnp.where(match, keys, INVALID_KEY - 1), axis=-1)
+    word = jnp.where(is_fixed, ((fixed_key + _KEY_BIAS) << _STAMP_BITS) | 1, 0).reshape(-1)
+    # Reserve the fixed cells. Two fixed agents on one cell (inconsistent constraints) leave one
+    # reservation; the caller detects the conflict in the result (both agents keep that cell).
+    cells = jnp.where(is_fixed, jnp.arange(b, dtype=jnp.int32)[:, None] * hw + fixed, b * hw).reshape(-1)
+    agent = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (b, n)).reshape(-1)
+    if packed:
+        now = grid.at[cells].get(mode="fill", fill_value=0) & 0xFFFF
+        grid = grid.at[cells].set(((agent + 1) << 16) | now, mode="drop")
+    else:
+        grid = grid.at[cells].set(agent, mode="drop")
+    root = jnp.where(jnp.all(is_fixed, axis=1), n, 0).astype(jnp.int32)
+    return word, grid, root

@@ -74,6 +74,7 @@ def test_expert_mapf_text_reports_success_soc_makespan(capsys, tmp_path):
         (["--checkpoint", "nowhere", "--map", "warehouse_tiny", "--agents", "4", "--steps", str(10**8)], "--steps"),
         (["--policy", "greedy", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "--policy"),
         (["--agents", "4", "--steps", "8"], "--map"),
+        (["--policy", "lacam", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "--task mapf or lmapf"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
@@ -109,3 +110,18 @@ def test_a_long_expert_evaluation_streams_in_chunks(capsys):
     assert status == 0, err
     report = json.loads(out)
     assert report["steps"] == 2500 and report["throughput"] > 0 and report["collisions"] == 0
+
+
+@pytest.mark.slow
+def test_lacam_mapf_json_solves_where_pibt_livelocks(capsys, tmp_path):
+    # A corridor with a dead end: the agent parked on its goal in the pocket must let the other
+    # pass. LaCAM plans it; the report is the env's own metrics of the executed plan.
+    grid = tmp_path / "pocket.txt"
+    grid.write_text(".....\n##.##\n")
+    status, out, err = run_cli(capsys, "--policy", "lacam", "--map", str(grid), "--agents", "2", "--steps", "24",
+                               "--task", "mapf", "--seed", "1", "--json")
+    assert status == 0, err
+    report = json.loads(out)
+    assert report["policy"] == "lacam" and report["task"] == "mapf"
+    assert report["success"] == 1.0 and report["collisions"] == 0
+    assert 0 < report["makespan"] <= 24 and report["soc"] >= report["makespan"]

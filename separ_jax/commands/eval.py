@@ -4,7 +4,11 @@
                [--collision stay] [--seed 0] [--episodes 1] [--json]
 
 Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`), ``random`` (uniform over the
-five actions, a floor), or a trained policy with ``--checkpoint DIR|FILE`` (greedy and sampled,
+five actions, a floor), ``lacam`` (the complete planner of :mod:`experts.lacam` as
+:class:`experts.policies.LaCAMPolicy`: in ``mapf`` one search at the first step, its plan
+executed, the search's horizon the episode; in ``lmapf`` a search to the current goals every
+:data:`LACAM_REPLAN_EVERY` steps, its first steps executed; PIBT wherever no plan was found within
+the :data:`LACAM_ITERATIONS` budget; not ``mapd``, whose idle agents have no goal), or a trained policy with ``--checkpoint DIR|FILE`` (greedy and sampled,
 beside the expert on the same instances: :func:`separ_jax.evaluate.compare_with_expert`);
 ``--policy`` and ``--checkpoint`` exclude each other.
 
@@ -29,7 +33,16 @@ from separ_jax.commands.env_args import (RANGES, add_env_arguments, check_agent_
 if TYPE_CHECKING:
     from env.types import EnvConfig
 
-POLICIES = ("expert", "random")
+POLICIES = ("expert", "random", "lacam")
+
+LACAM_ITERATIONS = 4096
+"""``--policy lacam``: the search's iteration and node budget."""
+
+LACAM_REPLAN_EVERY = 16
+"""``--policy lacam`` in ``lmapf``: steps between searches."""
+
+LACAM_MAX_LENGTH = 1024
+"""``--policy lacam``: the longest plan kept (longer ones are followed for this many steps)."""
 
 
 def register(subparsers) -> None:
@@ -43,7 +56,7 @@ def register(subparsers) -> None:
     # The policy source: a named baseline or a trained checkpoint, never both.
     source = p.add_mutually_exclusive_group()
     source.add_argument("--policy", choices=POLICIES, default=None,
-                        help="a baseline policy: expert (PIBT) or random (default: expert)")
+                        help="a baseline policy: expert (PIBT), random or lacam (default: expert)")
     source.add_argument("--checkpoint", metavar="DIR|FILE",
                         help="a trained policy (run directory or checkpoint file): evaluated greedy and "
                              "sampled, beside the expert, on the same instances")
@@ -61,6 +74,10 @@ def check_args(args: argparse.Namespace) -> None:
     check_env_args(args)
     check_count("--episodes", args.episodes, *RANGES["episodes"])
     check_agent_slots(args.agents, args.episodes, "--episodes")
+    if getattr(args, "policy", None) == "lacam" and args.task == "mapd":
+        from env.errors import InputError
+
+        raise InputError("--policy lacam plans every agent to its goal: --task mapf or lmapf (mapd has idle agents)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -98,7 +115,7 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     """Rolls out a baseline policy and returns the report (see the module docstring).
 
     Args:
-      policy: ``expert`` or ``random``. map_spec: a map spec (see ``env.map_specs.load_map``).
+      policy: ``expert``, ``random`` or ``lacam`` (mapf/lmapf). map_spec: a map spec (see ``env.map_specs.load_map``).
       config: the :class:`env.types.EnvConfig` of the episodes (agents N, steps T, task, ...).
       seed: PRNG seed of the instances. episodes: B episodes run in parallel.
     Raises:
@@ -119,7 +136,15 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     env = Environment(grid_map, config)
     # The chunked evaluation (env.rollout.make_evaluation): memory independent of --steps, and
     # the same instances and results as one scan over the episode (baseline_rollout's).
-    actor = baseline_policy("pibt" if policy == "expert" else policy, env.num_agents)
+    lacam_config = None
+    if policy == "lacam":
+        from experts.lacam import LaCAMConfig
+
+        length = min(steps, LACAM_MAX_LENGTH)
+        lacam_config = LaCAMConfig(max_nodes=LACAM_ITERATIONS, max_iterations=LACAM_ITERATIONS, max_length=length,
+                                   horizon=steps if task == "mapf" and steps <= LACAM_MAX_LENGTH else 0)
+    actor = baseline_policy("pibt" if policy == "expert" else policy, env.num_agents, lacam_config,
+                            replan_every=0 if task == "mapf" else LACAM_REPLAN_EVERY)
     evaluation = make_evaluation(env, actor, steps)
     run = lambda params, keys: evaluation(None, params, None, keys)[:2]  # (metrics, done_step)
     keys = jax.random.split(jax.random.key(seed), episodes)
