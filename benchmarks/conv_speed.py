@@ -3,9 +3,9 @@ one (the baseline, kept here verbatim), forward and forward + backward.
 
 Training runs the CNN inside scans (the rollout's scan over time, the update's epochs x
 minibatches), where XLA:CPU's convolution *gradient* has a slow path. The model's layer
-(:class:`separ_jax.model.layers.Conv`) runs XLA's convolution forward and a custom backward
-(shifted-view matmuls for the kernel gradient, a forward convolution for the input gradient);
-the baseline, :class:`BaselineMatmulConv`, is the layer it replaced (im2col: shifted views
+(:class:`separ_jax.model.layers.Conv`) computes :func:`separ_jax.model.layers.conv2d`: on CPU
+one banded (row-Toeplitz) matmul per layer, forward and backward by autodiff; elsewhere XLA's
+convolution forward with a custom backward. The baseline, :class:`BaselineMatmulConv`, is the layer it replaced (im2col: shifted views
 concatenated, one matmul, forward and backward by autodiff). Both build the tiny feature
 extractor's CNN (two VGG blocks of three 3x3 convs and a 2x2 pool, the last conv, the two FC
 layers) with the same parameters, on ``--batch`` binary observations of ``13 x m x m``, and

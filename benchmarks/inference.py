@@ -17,8 +17,14 @@ on their values). Reported per N: ``separ_ms_per_env_step``, ``pibt_ms_per_env_s
 fit ``time ∝ N^k`` over the N given. Goal (issue 12): SePar <= 3 ms per environment-step at
 128 agents on the 2-core CPU; the paper presents its per-step time as linear in N.
 
+``--pieces`` also times the parts of SePar's decision on their own, each jitted separately
+(``pieces_ms_per_env_step``: ``commit_plan`` — PIBT's plan with its commit order —, ``cnn`` —
+the feature extractor's CNN + FC —, ``features`` — CNN + LSTM —, ``encoder`` — the MAT encoder
+from the LSTM output — and ``decode`` — cached decoding with bound tokens and the shield, from
+ô); they add up to about the whole, less the fusion across them.
+
     python benchmarks/inference.py [--agents 32 64 128 256 512] [--batch 1] [--preset tiny]
-                                   [--map warehouse_small] [--repeats 11] [--json]
+                                   [--map warehouse_small] [--repeats 11] [--pieces] [--json]
 """
 
 from __future__ import annotations
@@ -53,9 +59,12 @@ def _fit_exponent(ns: list[int], ms: list[float]) -> float | None:
     return float(np.polyfit(np.log(ns), np.log(ms), 1)[0])
 
 
-def measure(agents: int, batch: int, preset: str, map_name: str, order: str, repeats: int) -> dict:
-    """One row: ms per environment-step of SePar, PIBT and the observation at N = ``agents``."""
+def measure(agents: int, batch: int, preset: str, map_name: str, order: str, repeats: int,
+            pieces: bool = False) -> dict:
+    """One row: ms per environment-step of SePar, PIBT and the observation at N = ``agents``
+    (with ``pieces``, also the parts of SePar's decision timed on their own)."""
     import jax
+    import jax.numpy as jnp
 
     from env.environment import Environment
     from env.map_specs import load_map
@@ -64,8 +73,10 @@ def measure(agents: int, batch: int, preset: str, map_name: str, order: str, rep
     from env.types import EnvConfig
     from experts.policies import PIBTPolicy
     from separ_jax.config import ModelSettings
+    from experts import pibt
     from separ_jax.model.api import SeparModel
-    from separ_jax.policy import SeparPolicy
+    from separ_jax.model.network import SeparNetwork
+    from separ_jax.policy import SeparPolicy, geometry_of
 
     fov = 11
     env = Environment(load_map(map_name), EnvConfig(num_agents=agents, task="mapd"))
@@ -86,9 +97,28 @@ def measure(agents: int, batch: int, preset: str, map_name: str, order: str, rep
     separ_ms = _median_ms(separ_act, (params, env.params, start.env, obs, start.policy), repeats) / batch
     pibt_ms = _median_ms(pibt_act, (env.params, start.env, pibt_state), repeats) / batch
     observe_ms = _median_ms(observe, (env.params, start.env), repeats) / batch
-    return {"agents": agents, "batch": batch, "preset": preset, "map": map_name, "order": order,
-            "separ_ms_per_env_step": separ_ms, "pibt_ms_per_env_step": pibt_ms,
-            "observe_ms_per_env_step": observe_ms, "separ_over_pibt": separ_ms / pibt_ms}
+    row = {"agents": agents, "batch": batch, "preset": preset, "map": map_name, "order": order,
+           "separ_ms_per_env_step": separ_ms, "pibt_ms_per_env_step": pibt_ms,
+           "observe_ms_per_env_step": observe_ms, "separ_over_pibt": separ_ms / pibt_ms}
+    if pieces:
+        st = start.policy
+        plan = jax.jit(lambda ep, s, e: jax.vmap(pibt.plan_with_order, in_axes=(None, 0, 0))(ep, s, e)[:2])
+        cnn = jax.jit(lambda p, o: model.network.apply(p, o, method=SeparNetwork.embed))
+        feats = jax.jit(lambda p, o, c, r: model.features(p, o, c, r).z)
+        encoder = jax.jit(lambda p, z, m: model.network.apply(p, z, m, method=SeparNetwork.encode)[0])
+        _, commit = plan(env.params, start.env, st.expert)
+        z = feats(params, obs, st.carry, st.reset)
+        mask = jnp.ones(commit.shape, bool)
+        rep = encoder(params, z, mask)
+        geometry = geometry_of(env.params, start.env) if model.config.uses_geometry else None
+        decode = jax.jit(lambda p, r, m, o, g: model.decode(p, r, m, o, None, True, g).actions)
+        row["pieces_ms_per_env_step"] = {
+            "commit_plan": _median_ms(plan, (env.params, start.env, st.expert), repeats) / batch,
+            "cnn": _median_ms(cnn, (params, obs), repeats) / batch,
+            "features": _median_ms(feats, (params, obs, st.carry, st.reset), repeats) / batch,
+            "encoder": _median_ms(encoder, (params, z, mask), repeats) / batch,
+            "decode": _median_ms(decode, (params, rep, mask, commit, geometry), repeats) / batch}
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--map", default="warehouse_small")
     ap.add_argument("--order", default="commit", help="SePar's decoding order (default: commit)")
     ap.add_argument("--repeats", type=int, default=11)
+    ap.add_argument("--pieces", action="store_true",
+                    help="also time the parts of SePar's decision on their own")
     ap.add_argument("--json", action="store_true", help="print one JSON object only")
     a = ap.parse_args(argv)
     if a.batch < 1 or a.repeats < 1 or any(n < 1 for n in a.agents):
@@ -112,10 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     try:
         for n in a.agents:
-            r = measure(n, a.batch, a.preset, a.map, a.order, a.repeats)
+            r = measure(n, a.batch, a.preset, a.map, a.order, a.repeats, a.pieces)
             rows.append(r)
             log(f"  N={n:4d}  SePar {r['separ_ms_per_env_step']:8.2f} ms  PIBT {r['pibt_ms_per_env_step']:7.3f} ms  "
                 f"observe {r['observe_ms_per_env_step']:7.3f} ms  SePar/PIBT x{r['separ_over_pibt']:.0f}")
+            if a.pieces:
+                log("          pieces (ms): " + "  ".join(
+                    f"{k} {v:.2f}" for k, v in r["pieces_ms_per_env_step"].items()))
     except (InputError, ValueError) as e:
         print(f"inference: error: {e}", file=sys.stderr)
         return 2
@@ -134,6 +169,13 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"| {r['agents']} | {r['separ_ms_per_env_step']:.2f} | {r['pibt_ms_per_env_step']:.3f} | "
               f"{r['observe_ms_per_env_step']:.3f} | {r['separ_over_pibt']:.0f}x |")
+    if a.pieces:
+        names = list(rows[0]["pieces_ms_per_env_step"]) if rows else []
+        print("\n| N | " + " | ".join(f"{k} ms" for k in names) + " |")
+        print("|---|" + "---|" * len(names))
+        for r in rows:
+            print(f"| {r['agents']} | " + " | ".join(
+                f"{r['pieces_ms_per_env_step'][k]:.2f}" for k in names) + " |")
     k = {name: ("n/a" if v is None else f"{v:.2f}") for name, v in fits.items()}
     print(f"\nfit time ∝ N^k over N = {ns}: SePar k = {k['k_separ']}, PIBT k = {k['k_pibt']}")
     print("goals:", json.dumps(goals))

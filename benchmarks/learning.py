@@ -52,6 +52,8 @@ SWITCHES = {
     "per_agent": ["loss.advantage=per_agent"], "joint": ["loss.advantage=joint"],
     "value_norm": ["ppo.value_norm=true"], "no_value_norm": ["ppo.value_norm=false"],
     "index": ["loss.order=index"], "priority": ["loss.order=priority"], "commit": ["loss.order=commit"],
+    # The update's split (issue 12: fewer gradient steps per iteration, checked for learning).
+    "epochs1": ["ppo.epochs=1"], "epochs2": ["ppo.epochs=2"], "mb1": ["ppo.minibatches=1"],
 }
 
 

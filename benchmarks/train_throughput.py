@@ -10,8 +10,9 @@ with ``env.num_agents = N`` and times:
   observations, PIBT labels and cached autoregressive decoding, GAE, the PPO + BC updates);
 * the two halves on their own (``Trainer.collect``: the rollout; ``Trainer.learn``: GAE and
   the updates), each jitted by itself on the same state;
-* inside the update, the feature extractor's CNN forward + backward over one minibatch
-  (times the number of minibatch steps), the part that dominates the update on CPU.
+* inside the update, where one minibatch gradient step spends its time (:func:`update_parts`):
+  the gradients of the CNN, the LSTM, the encoder, the two teacher-forced decoder passes and the
+  whole loss, each over the first minibatch (``profile.minibatch_step_ms``).
 
 The compile is excluded (reported separately); each timed call ends with ``block_until_ready``
 and the state is threaded from call to call as in training. Each (preset, N) row runs in a
@@ -78,6 +79,85 @@ def _median_time(fn, args, repeats: int) -> float:
     return statistics.median(times)
 
 
+PARTS = ("cnn", "lstm", "encoder", "decoder", "loss")
+
+
+def update_parts(trainer, runner, collected, repeats: int) -> dict:
+    """Where one PPO + BC minibatch step of the update spends its time, by part.
+
+    Each part's gradient (with respect to all parameters) over the first minibatch of
+    ``collected`` is timed as ``epochs x minibatches`` steps of a ``lax.scan`` — the update's own
+    shape — that moves the parameters a tiny step along the gradient every time, so XLA cannot
+    hoist a loop-invariant gradient out of the loop (a scan over constant parameters measures
+    one step, not all of them). Parts: ``cnn`` (the feature extractor's CNN + FC over the
+    ``[T, b, N]`` observations), ``lstm`` (the LSTM over time, from fixed CNN outputs),
+    ``encoder``, ``decoder`` (the two teacher-forced passes: PPO's actions and BC's labels, with
+    the geometry of the config) and ``loss`` (the whole :meth:`Trainer.loss`, all of them
+    together). Returns seconds per minibatch step per part.
+    """
+    import jax
+    import jax.numpy as jnp
+    from jax import lax
+
+    from separ_jax.model.decoding import decode_teacher_forced
+    from separ_jax.model.geometry import Geometry
+    from separ_jax.model.network import SeparNetwork
+
+    config, model = trainer.config, trainer.model
+    net = model.network
+    steps = config.ppo.epochs * config.ppo.minibatches
+    size = config.num_envs // config.ppo.minibatches
+    params = runner.params
+    advantages, returns, _ = jax.jit(trainer.advantages)(runner, collected.traj, collected.last_values)
+    first = lambda x, axis: jax.tree.map(lambda a: a[:, :size] if axis == 1 else a[:size], x)
+    traj, carry0 = first(collected.traj, 1), first(collected.carry0, 0)
+    batch = (traj, carry0, advantages[:, :size], returns[:, :size], None)
+    t, b, n = traj.obs.shape[:3]
+    obstacles = trainer.env.params.obstacles
+    flat = lambda x: x.reshape((t * b, *x.shape[2:]))
+    mask = jnp.ones((t * b, n), bool)
+    geometry = (Geometry(positions=flat(traj.positions), obstacles=obstacles)
+                if model.config.uses_geometry else None)
+
+    def cnn(p):
+        return net.apply(p, traj.obs, method=SeparNetwork.embed)
+
+    def lstm(p, u):
+        body = lambda c, xs: net.apply(p, c, xs[0], xs[1], method=SeparNetwork.recur)
+        return lax.scan(body, carry0, (u, traj.reset))[1]
+
+    u = jax.jit(cnn)(params)
+    z = jax.jit(lstm)(params, u)
+    rep = jax.jit(lambda p: net.apply(p, flat(z), mask, method=SeparNetwork.encode)[0])(params)
+
+    def decoder(p):
+        total = 0.0
+        for actions in (traj.actions, traj.expert_actions):
+            out = decode_teacher_forced(net, p, rep, mask, flat(traj.order), flat(actions), geometry)
+            total = total + jnp.sum(out.log_probs) + jnp.sum(out.entropy)
+        return total
+
+    scalar = {
+        "cnn": lambda p: jnp.sum(cnn(p)),
+        "lstm": lambda p: jnp.sum(lstm(p, u)),
+        "encoder": lambda p: jnp.sum(net.apply(p, flat(z), mask, method=SeparNetwork.encode)[0]),
+        "decoder": decoder,
+        "loss": lambda p: trainer.loss(p, batch, 1.0, obstacles)[0],
+    }
+
+    def timed(fn):
+        def run(p):
+            def body(p, _):
+                g = jax.grad(fn)(p)
+                return jax.tree.map(lambda a, d: a - 1e-12 * d, p, g), None
+            return lax.scan(body, p, None, length=steps)[0]
+        compiled = jax.jit(run)
+        jax.block_until_ready(compiled(params))  # compile, excluded
+        return _median_time(compiled, (params,), repeats) / steps
+
+    return {name: timed(fn) for name, fn in scalar.items()}
+
+
 def train_speed(preset: str, agents: int, overrides: list[str], repeats: int) -> dict:
     """Times whole training iterations, their halves and the update's CNN (see the module doc)
     for model ``preset`` with ``agents`` agents; returns one row."""
@@ -111,22 +191,8 @@ def train_speed(preset: str, agents: int, overrides: list[str], repeats: int) ->
     collect_s = _median_time(collect, (runner, env_params, tables), repeats)
     learn_s = _median_time(learn, (runner, collected, env_params.obstacles), repeats)
 
-    # The update's CNN: forward + backward over one minibatch's observations, in a scan of the
-    # update's minibatch steps (the update runs its CNN inside scans too).
-    model = trainer.model
-    steps = config.ppo.epochs * config.ppo.minibatches
-    size = config.num_envs // config.ppo.minibatches
-    obs_mb = collected.traj.obs[:, :size]
-
-    def cnn_updates(params, obs):
-        def body(acc, _):
-            g = jax.grad(lambda p: jnp.sum(model.network.apply(p, obs, method=SeparNetwork.embed)))(params)
-            return jax.tree.map(jnp.add, acc, g), None
-        return jax.lax.scan(body, jax.tree.map(jnp.zeros_like, params), None, length=steps)[0]
-
-    cnn = jax.jit(cnn_updates)
-    jax.block_until_ready(cnn(runner.params, obs_mb))
-    cnn_s = _median_time(cnn, (runner.params, obs_mb), repeats)
+    parts = update_parts(trainer, runner, collected, repeats)
+    cnn_s = parts["cnn"] * config.ppo.epochs * config.ppo.minibatches
 
     n, b, t = agents, config.num_envs, config.rollout_steps
     agent_steps = n * b * t
@@ -150,6 +216,7 @@ def train_speed(preset: str, agents: int, overrides: list[str], repeats: int) ->
             "update_fraction": learn_s / (collect_s + learn_s),
             "update_cnn_forward_backward_s": cnn_s,
             "update_cnn_fraction_of_update": cnn_s / learn_s,
+            "minibatch_step_ms": {k: 1e3 * v for k, v in parts.items()},
         },
         "peak_rss_gb": peak_rss_gb,
         "estimated_train_memory_gb": estimate["train_memory_gb"],

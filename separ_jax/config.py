@@ -105,7 +105,9 @@ class PPOSettings:
     Attributes:
       lr: Adam learning rate. max_grad_norm: global gradient-norm clip.
       gamma, gae_lambda: discount and GAE λ.
-      clip: ratio clip ε. epochs: passes over each rollout. minibatches: splits of the B envs.
+      clip: ratio clip ε. epochs: passes over each rollout (2: on the demo the same final
+        fraction of the expert as 4 at half the update's cost, benchmarks/RESULTS.md "Speed and
+        memory, part 3"). minibatches: splits of the B envs.
       value_coef: weight of the value loss (Huber, ``huber_delta``; MAT's choice).
       entropy_coef: entropy bonus weight.
       value_norm: normalise the value targets with running statistics of the returns
@@ -119,7 +121,7 @@ class PPOSettings:
     gamma: float = 0.95
     gae_lambda: float = 0.95
     clip: float = 0.2
-    epochs: int = 4
+    epochs: int = 2
     minibatches: int = 2
     value_coef: float = 0.5
     huber_delta: float = 10.0

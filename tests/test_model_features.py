@@ -109,7 +109,7 @@ def test_every_odd_fov_gives_a_vector_x0(fov):
     ("VALID", 2, 2, 16, 32), ("VALID", 3, 7, 4, 5),
 ])
 def test_conv_layer_equals_flax_conv_forward_and_gradients(padding, k, hw, c_in, c_out):
-    """``layers.Conv`` (XLA's conv forward, custom backward) is ``nn.Conv``: same parameters,
+    """``layers.Conv`` (:func:`layers.conv2d`: the banded matmul on CPU) is ``nn.Conv``: same parameters,
     same outputs, same gradients for the kernel, the bias and the input."""
     import flax.linen as nn
 
@@ -123,6 +123,34 @@ def test_conv_layer_equals_flax_conv_forward_and_gradients(padding, k, hw, c_in,
     loss = lambda m: (lambda p, x: jnp.sum(jnp.sin(m.apply(p, x))))
     got = jax.grad(loss(ours), argnums=(0, 1))(params, x)
     want = jax.grad(loss(ref), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("impl", ["banded_conv2d", "xla_conv2d"])
+@pytest.mark.parametrize("padding,k,hw,c_in,c_out", [
+    ("SAME", 3, 11, 13, 8), ("SAME", 3, 5, 8, 16), ("SAME", 2, 6, 3, 4), ("VALID", 3, 7, 4, 5),
+])
+def test_both_convolutions_equal_xla_convolution_and_its_autodiff(impl, padding, k, hw, c_in, c_out):
+    """Both ways :func:`layers.conv2d` may compute a convolution (the banded matmul on CPU, XLA's
+    convolution with the custom backward elsewhere) give ``lax.conv``'s outputs and autodiff
+    gradients, also inside a ``lax.scan`` (where the update runs them)."""
+    from separ_jax.model import layers
+
+    conv = getattr(layers, impl)
+    x = jax.random.normal(jax.random.PRNGKey(hw), (4, hw, hw, c_in))
+    w = jax.random.normal(jax.random.PRNGKey(k), (k, k, c_in, c_out)) * 0.3
+    ref = lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), padding,
+                                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    np.testing.assert_allclose(conv(x, w, padding), ref(x, w), rtol=1e-5, atol=1e-5)
+
+    def scanned(f):
+        def body(w, _):
+            g = jax.grad(lambda w, x: jnp.sum(jnp.sin(f(x, w))), argnums=(0, 1))(w, x)
+            return w - 0.01 * g[0], g[1]
+        return jax.jit(lambda w: jax.lax.scan(body, w, None, length=2))
+
+    got, want = scanned(lambda x, w: conv(x, w, padding))(w), scanned(ref)(w)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 

@@ -15,6 +15,7 @@ from typing import Callable
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 RELU_GAIN = math.sqrt(2.0)
 """Orthogonal gain for a layer followed by ReLU/GELU."""
@@ -85,17 +86,51 @@ def _same_pads(k: int) -> tuple[int, int]:
     return lo, k - 1 - lo
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
-    """Stride-1 2-D convolution with a backward pass that stays fast inside loops.
+@functools.lru_cache(maxsize=None)
+def _band_selector(width_in: int, width_out: int, k: int) -> np.ndarray:
+    """``[W_in, W_out, k]`` 0/1: input column ``i`` feeds output column ``o`` through tap ``d``
+    when ``i = o + d`` (a stride-1 convolution along one image row)."""
+    sel = np.zeros((width_in, width_out, k), np.float32)
+    for o in range(width_out):
+        for d in range(k):
+            sel[o + d, o, d] = 1.0
+    return sel
 
-    Args:
-      x: ``[B, H, W, C_in]`` float32 (channels-last).
-      kernel: ``[k, k, C_in, C_out]`` (HWIO, ``nn.Conv``'s layout).
-      padding: ``"SAME"`` or ``"VALID"`` (static).
-    Returns:
-      ``[B, H', W', C_out]`` (``H' = H`` for SAME, ``H - k + 1`` for VALID), the same numbers
-      as ``nn.Conv`` without bias.
+
+def banded_conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
+    """The same convolution as :func:`conv2d`, computed as one matrix product per layer.
+
+    Each output row is the ``k`` (padded) input rows it covers, flattened and concatenated
+    (``[k * W_p * C_in]``), times a banded matrix built from the kernel (``[k * W_p * C_in,
+    W_out * C_out]``, the kernel's taps placed on the diagonals; a row-Toeplitz matrix). For the
+    tiny network's 8-16 channels on 11x11 and 5x5 maps that does ~3-4x the convolution's
+    multiply-adds, but as a matmul of ``[B * H_out, k * W_p * C_in] @ [.., W_out * C_out]`` it
+    runs several times faster on CPU than XLA's convolution, whose inner products over 8
+    channels keep the vector units idle, and its gradient is two more matmuls plus a sum over
+    the band (autodiff, no slow in-loop convolution gradient).
+
+    Args/returns as :func:`conv2d`.
+    """
+    b, _, _, c_in = x.shape
+    k, c_out = kernel.shape[0], kernel.shape[-1]
+    if padding == "SAME":
+        lo, hi = _same_pads(k)
+        x = jnp.pad(x, ((0, 0), (lo, hi), (lo, hi), (0, 0)))
+    h_p, w_p = x.shape[1], x.shape[2]
+    h_out, w_out = h_p - k + 1, w_p - k + 1
+    rows = x.reshape(b, h_p, w_p * c_in)
+    covered = jnp.concatenate([rows[:, dy:dy + h_out] for dy in range(k)], -1)  # [B, H', k*W_p*C_in]
+    band = jnp.einsum("iod,ydcf->yicof", _band_selector(w_p, w_out, k), kernel)
+    band = band.reshape(k * w_p * c_in, w_out * c_out)
+    y = covered.reshape(b * h_out, k * w_p * c_in) @ band
+    return y.reshape(b, h_out, w_out, c_out)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def xla_conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
+    """XLA's convolution with a backward pass that stays fast inside loops.
+
+    Args/returns as :func:`conv2d`.
 
     Why a custom VJP: XLA:CPU runs a convolution's *weight gradient* (a convolution that
     contracts over the batch) inside a ``lax.scan``/``while`` body 10-30x slower than the
@@ -133,15 +168,36 @@ def _conv2d_bwd(padding, residuals, g):
     return dx, dk
 
 
-conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+xla_conv2d.defvjp(_conv2d_fwd, _conv2d_bwd)
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
+    """Stride-1 2-D convolution, computed the way that is fastest on the default backend.
+
+    Args:
+      x: ``[B, H, W, C_in]`` float32 (channels-last).
+      kernel: ``[k, k, C_in, C_out]`` (HWIO, ``nn.Conv``'s layout).
+      padding: ``"SAME"`` or ``"VALID"`` (static).
+    Returns:
+      ``[B, H', W', C_out]`` (``H' = H`` for SAME, ``H - k + 1`` for VALID), the same numbers
+      as ``nn.Conv`` without bias (to float32 rounding: the sums run in another order).
+
+    On CPU: :func:`banded_conv2d` (one matmul per layer; measured on the demo's update, one PPO
+    minibatch gradient step at 8 agents: 1.6x faster than :func:`xla_conv2d`, benchmarks/RESULTS.md
+    "Speed and memory, part 3"). Elsewhere (GPU/TPU, where the vendor convolutions are fast):
+    :func:`xla_conv2d`. The choice is made when the program is traced.
+    """
+    if jax.default_backend() == "cpu":
+        return banded_conv2d(x, kernel, padding)
+    return xla_conv2d(x, kernel, padding)
 
 
 class Conv(nn.Module):
     """A stride-1 k x k convolution layer (:func:`conv2d` + bias), a drop-in for ``nn.Conv``.
 
     Same parameters as ``nn.Conv`` (``kernel [k, k, C_in, C_out]``, ``bias [C_out]``), the same
-    result (``SAME`` or ``VALID`` padding, channels-last), a backward pass without XLA:CPU's
-    slow in-loop convolution gradient (see :func:`conv2d`).
+    result (``SAME`` or ``VALID`` padding, channels-last), computed by :func:`conv2d` (no
+    XLA:CPU slow in-loop convolution gradient).
     """
 
     features: int
