@@ -103,9 +103,14 @@ def test_attention_flops_scale_with_agents():
     assert f1.total == f1.features + f1.encoder + f1.decoder
 
 
-def test_flops_agree_with_xla_cost_analysis():
+def test_flops_agree_with_xla_cost_analysis(monkeypatch):
     """XLA's count skips zero-padding taps and adds elementwise ops, so only the order of
-    magnitude must agree: within [0.6, 1.5] of ours for each part."""
+    magnitude must agree: within [0.6, 1.5] of ours for each part. Counted on the convolution
+    form of the CNN (``layers.xla_conv2d``): ours is the model's arithmetic, not the extra
+    multiply-adds of the banded matmuls that compute it on CPU."""
+    from separ_jax.model import layers
+
+    monkeypatch.setattr(layers, "conv2d", layers.xla_conv2d)
     cfg = make_config("tiny", fov=7)
     model = SeparModel(cfg)
     params = shapes(cfg)  # abstract: lowering needs no values

@@ -204,11 +204,15 @@ def test_decoding_orders_are_permutations_and_priority_is_the_experts():
     np.testing.assert_array_equal(decoding_order("priority", None, env.params, states, experts), expected)
 
 
-def test_training_flops_agree_with_xla_cost_analysis():
+def test_training_flops_agree_with_xla_cost_analysis(monkeypatch):
     """The analytic update count (per agent-step, per epoch) against XLA's count of one loss
     gradient on a one-step rollout (XLA counts a loop body once, so T = 1 keeps it exact).
-    XLA skips zero-padding taps and adds elementwise work: within [0.6, 1.5]."""
-    from separ_jax.model import make_config
+    XLA skips zero-padding taps and adds elementwise work: within [0.6, 1.5]. Counted on the
+    convolution form of the CNN (``layers.xla_conv2d``, the model's arithmetic; the banded
+    matmuls that compute it on CPU do ~3x the multiply-adds)."""
+    from separ_jax.model import layers, make_config
+
+    monkeypatch.setattr(layers, "conv2d", layers.xla_conv2d)
     from separ_jax.model.flops import training_flops_per_agent_step
 
     config = smoke("rollout_steps=1", "num_envs=2", "ppo.minibatches=1")
