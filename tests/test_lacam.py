@@ -29,16 +29,8 @@ from experts.batching import pad_map, stack_params
 from experts.policies import LaCAMPolicy
 from lacam_reference import NO_SOLUTION, SOLVED, ReferenceLaCAM, check_plan
 
-# One-cell corridors, dead ends and a loop (as tests/test_pibt.py): PIBT alone livelocks here.
-CORRIDORS = """
-.....#.....
-.###.#.###.
-.#.......#.
-.#.##.##.#.
-...#...#...
-##.#.#.#.##
-.....#.....
-"""
+# One-cell corridors, dead ends and a loop: PIBT alone livelocks here.
+from test_pibt import CORRIDORS  # noqa: E402  (the same map as the PIBT tests)
 
 ROOM = """
 .......
