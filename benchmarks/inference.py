@@ -62,7 +62,25 @@ def _fit_exponent(ns: list[int], ms: list[float]) -> float | None:
 def measure(agents: int, batch: int, preset: str, map_name: str, order: str, repeats: int,
             pieces: bool = False) -> dict:
     """One row: ms per environment-step of SePar, PIBT and the observation at N = ``agents``
-    (with ``pieces``, also the parts of SePar's decision timed on their own)."""
+    (with ``pieces``, also the parts of SePar's decision timed on their own), for a fresh
+    initialisation of the ``preset`` network (the training defaults' bind and shield, m = 11)."""
+    import jax
+
+    from separ_jax.config import ModelSettings
+    from separ_jax.model.api import SeparModel
+
+    fov = 11
+    model = SeparModel(ModelSettings(preset=preset).model_config(fov))
+    params = model.init(jax.random.PRNGKey(0), agents)
+    return measure_model(model, params, agents, batch, map_name, order, repeats, pieces, fov=fov, preset=preset)
+
+
+def measure_model(model, params, agents: int, batch: int, map_name: str, order: str, repeats: int,
+                  pieces: bool = False, fov: int = 11, preset: str | None = None) -> dict:
+    """:func:`measure`'s row for a given network: ``model`` a :class:`separ_jax.model.api.SeparModel`,
+    ``params`` its parameters (e.g. a trained policy's, :func:`separ_jax.driver.load_policy`),
+    ``fov`` the side m of the observation it reads, ``preset`` the label of the row's ``preset``.
+    Times in ms per environment-step (median of ``repeats`` / ``batch``), compile excluded."""
     import jax
     import jax.numpy as jnp
 
@@ -72,17 +90,12 @@ def measure(agents: int, batch: int, preset: str, map_name: str, order: str, rep
     from env.rollout import reset_episodes
     from env.types import EnvConfig
     from experts.policies import PIBTPolicy
-    from separ_jax.config import ModelSettings
     from experts import pibt
-    from separ_jax.model.api import SeparModel
     from separ_jax.model.network import SeparNetwork
     from separ_jax.policy import SeparPolicy, geometry_of
 
-    fov = 11
     env = Environment(load_map(map_name), EnvConfig(num_agents=agents, task="mapd"))
     tables = make_observation_tables(env)
-    model = SeparModel(ModelSettings(preset=preset).model_config(fov))
-    params = model.init(jax.random.PRNGKey(0), agents)
     separ = SeparPolicy(model, agents, fov, order=order, mode="greedy")
     pibt_policy = PIBTPolicy(agents)
     keys = jax.random.split(jax.random.PRNGKey(agents), batch)

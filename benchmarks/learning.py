@@ -17,7 +17,8 @@ and drop-offs) / the expert's. The training clock excludes the evaluations; it i
 compile of the chunk, as a user's run does.
 
 Outputs: a table per variant, the learning curves as a PNG (``--plot``; fraction of the expert
-against training seconds, the 60% goal dashed), and ``--json`` for one JSON object.
+against training seconds, the 60% goal dashed; matplotlib, ``pip install 'separ-jax[plot]'``), and
+``--json`` for one JSON object.
 
     python benchmarks/learning.py [--variants mixed,bc_only,rl_only] [--eval-every 10]
         [--eval-episodes 32] [--set key=value ...] [--plot benchmarks/learning_curve.png] [--json]
@@ -145,44 +146,40 @@ def train_variant(name: str, overrides: list[str], eval_every: int, episodes: in
 
 
 def plot(results: list[dict], path: str, goal: float = 0.6) -> None:
-    """Fraction of the expert against training seconds, one line per variant (pillow)."""
-    from PIL import Image, ImageDraw
+    """Fraction of the expert (greedy MAPD throughput / PIBT's on the same instances) against
+    training seconds, one line per variant, the goal dashed (matplotlib, the optional extra
+    ``separ-jax[plot]``; without it one line on stderr says so and nothing is written).
 
-    w, h, left, right, top, bottom = 720, 440, 70, 150, 30, 55
-    img = Image.new("RGB", (w, h), "white")
-    d = ImageDraw.Draw(img)
-    x_max = max(max(p["train_seconds"] for p in r["curve"]) for r in results) or 1.0
-    y_max = max(1.0, max(max(p["fraction_of_expert"] for p in r["curve"]) for r in results))
-    px = lambda x: left + (w - left - right) * x / x_max
-    py = lambda y: h - bottom - (h - top - bottom) * y / y_max
-    d.rectangle([left, top, w - right, h - bottom], outline="black")
-    for i in range(0, 6):
-        y = y_max * i / 5
-        d.line([left - 4, py(y), left, py(y)], fill="black")
-        d.text((left - 40, py(y) - 6), f"{100 * y:.0f}%", fill="black")
-    step = next(s for s in (10, 20, 30, 60, 120, 300, 600, 1800, 3600, float("inf")) if x_max / s <= 8)
-    x = 0.0
-    while step != float("inf") and x <= x_max:
-        d.line([px(x), h - bottom, px(x), h - bottom + 4], fill="black")
-        d.text((px(x) - 10, h - bottom + 8), f"{x:.0f}", fill="black")
-        x += step
-    for x in range(int(px(0)), int(px(x_max)), 12):  # the goal, dashed
-        d.line([x, py(goal), min(x + 6, px(x_max)), py(goal)], fill=(120, 120, 120))
-    d.text((w - right + 8, py(goal) - 6), f"goal {100 * goal:.0f}%", fill=(90, 90, 90))
-    d.text((left + 150, h - 22), "training seconds (compile included, evaluation excluded)", fill="black")
-    inst = results[0]["instances"]
-    d.text((8, 8), f"greedy MAPD throughput / PIBT expert's on the same instances: {inst['map']}, "
-                   f"{inst['num_agents']} agents, {inst['episodes']} episodes x {inst['max_steps']} steps", fill="black")
+    ``results``: :func:`train_variant`'s dicts (``variant``, ``curve`` of ``train_seconds`` [s] and
+    ``fraction_of_expert``, ``instances``); ``path``: the PNG, written atomically."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:
+        print("learning: the learning-curve PNG needs matplotlib: pip install 'separ-jax[plot]' (not written)",
+              file=sys.stderr)
+        return
+    fig = Figure(figsize=(7.2, 4.4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
     for k, r in enumerate(results):
-        colour = COLOURS.get(r["variant"], PALETTE[k % len(PALETTE)])
-        pts = [(px(p["train_seconds"]), py(p["fraction_of_expert"])) for p in r["curve"]]
-        d.line(pts, fill=colour, width=2)
-        for x, y in pts:
-            d.ellipse([x - 2, y - 2, x + 2, y + 2], fill=colour)
-        d.line([w - right + 8, top + 20 + 18 * k, w - right + 28, top + 20 + 18 * k], fill=colour, width=2)
-        d.text((w - right + 32, top + 14 + 18 * k), r["variant"], fill="black")
+        colour = tuple(c / 255 for c in COLOURS.get(r["variant"], PALETTE[k % len(PALETTE)]))
+        ax.plot([p["train_seconds"] for p in r["curve"]], [100 * p["fraction_of_expert"] for p in r["curve"]],
+                marker="o", markersize=3, linewidth=1.8, color=colour, label=r["variant"])
+    ax.axhline(100 * goal, color="#787878", linewidth=1, linestyle="--", label=f"goal {100 * goal:.0f}%")
+    top = max(100.0, max(100 * p["fraction_of_expert"] for r in results for p in r["curve"]))
+    ax.set_ylim(bottom=0, top=1.05 * top)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("training seconds (compile included, evaluation excluded)", fontsize=9)
+    ax.set_ylabel("greedy throughput, % of the PIBT expert's", fontsize=9)
+    inst = results[0]["instances"]
+    ax.set_title(f"greedy MAPD throughput / PIBT expert's on the same instances: {inst['map']}, "
+                 f"{inst['num_agents']} agents, {inst['episodes']} episodes x {inst['max_steps']} steps", fontsize=8)
+    ax.grid(True, linewidth=0.3, alpha=0.5)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+    fig.tight_layout()
     tmp = f"{path}.tmp{os.getpid()}.png"
-    img.save(tmp)
+    fig.savefig(tmp, format="png")
     os.replace(tmp, path)
 
 

@@ -17,8 +17,11 @@ Planners (``--planner``, one or several; default ``pibt``):
     ``lacam.solve``, compiled ahead and timed alone: ``seconds_per_instance`` = that search's
     wall clock / maps, ``plan_s`` the whole batch), then the plans are executed in the env by the
     rollout (:class:`experts.policies.LaCAMPolicy` with ``planning=False``; PIBT where a map has
-    no plan), so every metric is the env's own. The search's horizon is the episode: nodes at
-    depth >= 128 are not expanded (a longer plan could not succeed). Lifelong: the policy
+    no plan), so every metric is the env's own. The search's horizon is the episode: a node
+    whose depth plus its makespan lower bound exceeds 128 is not expanded (a longer plan could
+    not succeed; ``--lacam-depth-horizon``: only nodes at depth >= 128, the former rule), and
+    the search restarts from the start after ``--lacam-restart-after`` stalled expansions
+    (default 10; 0: never). Lifelong: the policy
     replans to the current goals every ``--replan-every`` steps inside the rollout
     (``seconds_per_instance`` = rollout wall clock / maps). LaCAM rows add ``planner_solved``
     (fraction of maps with a plan), ``planner_status`` (counts per status), ``iterations_max``,
@@ -34,6 +37,7 @@ Metrics per (task, N), means over maps:
 
     python benchmarks/pogema_suite.py [--json] [--agents 8 16 32 64] [--maps 128] [--tasks mapf lmapf]
                                       [--planner pibt lacam] [--lacam-iterations 2000] [--replan-every 16]
+                                      [--lacam-restart-after 10] [--lacam-depth-horizon]
 """
 
 from __future__ import annotations
@@ -54,7 +58,8 @@ MAZES = REPO.parent / "shared" / "maps" / "mazes"
 
 
 def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, seed: int = 0, planner: str = "pibt",
-                lacam_iterations: int = 2000, replan_every: int = 16) -> dict:
+                lacam_iterations: int = 2000, replan_every: int = 16, lacam_restart_after: int = 10,
+                lacam_bound: bool = True) -> dict:
     """One (task, N, planner) over the maps: a vmapped rollout and its metrics."""
     import jax
 
@@ -87,7 +92,8 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
         final, blocked, seconds = out.final, int(out.blocked.sum()), run_s
     else:
         final, blocked, compile_s, run_s, seconds, extra = _run_lacam(envs[0], params, keys, task, steps,
-                                                                       lacam_iterations, replan_every)
+                                                                       lacam_iterations, replan_every,
+                                                                       lacam_restart_after, lacam_bound)
     metrics = jax.device_get(jax.vmap(envs[0].metrics)(final, params))
 
     row = {"task": task, "agents": n, "planner": planner, "maps": len(envs), "steps": steps, "collisions": blocked,
@@ -110,7 +116,8 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
     return row
 
 
-def _run_lacam(env, params, keys, task: str, steps: int, iterations: int, replan_every: int):
+def _run_lacam(env, params, keys, task: str, steps: int, iterations: int, replan_every: int,
+               restart_after: int = 10, bound: bool = True):
     """LaCAM on every map (see the module docstring): ``(final states, blocked moves, compile_s,
     run_s, planning seconds, extra row fields)``."""
     import jax
@@ -120,13 +127,14 @@ def _run_lacam(env, params, keys, task: str, steps: int, iterations: int, replan
     from experts import lacam
     from experts.policies import LaCAMPolicy
 
-    cfg = lacam.LaCAMConfig(max_nodes=iterations, max_iterations=iterations, max_length=steps, horizon=steps)
     one_shot = task == "mapf"
+    cfg = lacam.LaCAMConfig(max_nodes=iterations, max_iterations=iterations, max_length=steps,
+                            horizon=steps, restart_after=restart_after, bound=bound)
     policy = LaCAMPolicy(env.num_agents, cfg, replan_every=0 if one_shot else replan_every, planning=not one_shot)
     start, run_key = jax.jit(lambda p, k: reset_episodes(env, policy, k, p, 0))(params, keys)
     rollout = jax.jit(make_rollout(env, policy, steps, emit=lambda s: (jnp.sum(s.info.blocked, axis=-1),
                                                                       s.extras["lacam_status"]), params_axis=0))
-    extra = {}
+    extra = {"lacam_iterations": iterations, "restart_after": restart_after, "bound": bound}
     t0 = time.perf_counter()
     if one_shot:
         solve = jax.jit(jax.vmap(lacam.solve, in_axes=(0, 0, 0, None)), static_argnums=3)
@@ -169,12 +177,20 @@ def main(argv=None) -> int:
     p.add_argument("--lacam-iterations", type=int, default=2000,
                    help="LaCAM's iteration (and node) budget per instance (default 2000)")
     p.add_argument("--replan-every", type=int, default=16, help="lifelong LaCAM: steps between replans (default 16)")
+    p.add_argument("--lacam-restart-after", type=int, default=10,
+                   help="LaCAM restarts from the start after this many stalled expansions (0: never; default 10)")
+    p.add_argument("--lacam-depth-horizon", action="store_true",
+                   help="LaCAM prunes by depth only, not by depth + the makespan lower bound (the former rule)")
     args = p.parse_args(argv)
     for name, value, low in (("--lacam-iterations", args.lacam_iterations, 1), ("--replan-every", args.replan_every, 1),
                              ("--maps", args.maps, 1)):
         if value < low or (name == "--lacam-iterations" and value >= 2**24):
             print(f"pogema_suite: error: {name} must be a positive integer below 2^24, got {value}", file=sys.stderr)
             return 2
+    if args.lacam_restart_after < 0:
+        print(f"pogema_suite: error: --lacam-restart-after must be >= 0, got {args.lacam_restart_after}",
+              file=sys.stderr)
+        return 2
     if min(args.agents) < 1:
         print(f"pogema_suite: error: --agents must be positive, got {min(args.agents)}", file=sys.stderr)
         return 2
@@ -190,7 +206,9 @@ def main(argv=None) -> int:
                 for planner in args.planner:
                     result["rows"].append(run_setting(task, n, names, root, planner=planner,
                                                       lacam_iterations=args.lacam_iterations,
-                                                      replan_every=args.replan_every))
+                                                      replan_every=args.replan_every,
+                                                      lacam_restart_after=args.lacam_restart_after,
+                                                      lacam_bound=not args.lacam_depth_horizon))
                     print(f"pogema_suite: done {task} N={n} {planner}", file=sys.stderr, flush=True)
     except InputError as e:
         print(f"pogema_suite: error: {e}", file=sys.stderr)

@@ -12,7 +12,7 @@ import os
 
 import numpy as np
 
-from env import warehouse
+from env import mazegen, warehouse
 from env.errors import InputError
 from env.maps import GridMap, _read_text, from_array, load_movingai_map, load_pogema_map, parse_pogema_string
 
@@ -22,7 +22,11 @@ def load_map(spec: str) -> GridMap:
 
     ``spec`` is one of: a warehouse preset name (``warehouse_small`` ...), ``FILE.yaml:NAME``
     (an entry of a POGEMA ``maps.yaml``), a MovingAI ``.map`` file, a POGEMA grid ``.txt`` file,
-    or a ``.npy`` array (True/1 = obstacle).
+    or a ``.npy`` array (True/1 = obstacle), or a generated map (:mod:`env.mazegen`):
+    ``generated:FAMILY:SEED`` (FAMILY ``mazes`` or ``random``, SEED a decimal integer in
+    ``[0, 2**63)``: that map at its own size) or ``generated:FAMILY`` (the held-out map of seed 0;
+    as a training ``env.map`` it names a stream of fresh maps, see :mod:`separ_jax.train`). A
+    spec starting with ``generated:`` is always read so, never as a file name.
 
     Returns:
       the :class:`GridMap` (obstacles ``[H, W]`` bool).
@@ -31,6 +35,8 @@ def load_map(spec: str) -> GridMap:
     """
     if spec in warehouse.PRESETS:
         return warehouse.make_preset(spec)
+    if spec.startswith(mazegen.PREFIX):
+        return mazegen.load_generated(spec)
     base, sep, entry = spec.rpartition(":")
     if sep and base.endswith((".yaml", ".yml")) and entry:
         return load_pogema_map(base, entry)

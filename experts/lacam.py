@@ -30,6 +30,23 @@ The algorithm (LaCAM; the successor generator is LaCAM2/lacam3's PIBT with swap)
   reinsertion). Measured on the 128 POGEMA mazes (``benchmarks/pogema_suite.py``) reinsertion
   *lowered* the success within 128 steps (N = 32: 0.49 against 0.59 without, plain PIBT
   successor), so it is off by default.
+* With a ``horizon`` H (a plan must fit H steps, e.g. the episode) and ``bound`` (the default),
+  a node is not expanded when its depth g plus h(Q) = max_i dist_i(Q_i) (the makespan still
+  needed: admissible) exceeds H, and a successor with g + h > H is recorded but not pushed:
+  LaCAM*'s pruning by f = g + h against the incumbent, with the bound H + 1 known before any
+  solution. It cuts no node of a plan of <= H steps whose recorded depth is its true depth
+  (a rewired ancestor leaves the descendants' recorded depth an upper bound).
+* Restarts (``restart_after``, 10 by default): after that many consecutive expansions of the top
+  node that pushed nothing, the start node is pushed again and the search dives anew from its
+  next low-level successor, keeping the stack below and the explored set. Why: a depth-first
+  dive that ends a few steps short of the goals at depth ~H (the mazes at N = 64: h = 2 at
+  depth 126) otherwise spends the whole budget in that node's low-level tree, which has up to
+  5^N entries; the new dive meets the old dive's configurations by shorter paths and rewires
+  them, so the next plan is shorter (lacam3 restarts at random, with probability 0.1 when a
+  proposal is known; ours is triggered by the stall and deterministic). Measured on the 128
+  POGEMA mazes, 2,000 iterations, H = 128: N = 64 from 98 to 123 maps with a plan, N = 48 from
+  115 to 128 (the bound alone: 98 at N = 64, unchanged). Restarts pop nothing, so
+  completeness and ``NO_SOLUTION`` are unchanged.
 * The successor generator (``swap=True``, the default) is lacam3's ``funcPIBT`` with the swap
   operation (Okumura, "Improving LaCAM for Scalable Eventually Optimal MAPF", IJCAI 2023): an
   agent whose best move needs it to pass a neighbour in a corridor tries its candidates in
@@ -136,9 +153,21 @@ class LaCAMConfig:
       swap: PIBT with LaCAM2's swap operation as the successor generator (else plain PIBT).
       rewire: when an explored configuration is reached by a shorter path, make the top node
         its parent and push it again (LaCAM*'s cost update, for that node only).
-      horizon: 0, or H > 0: nodes at depth >= H are not expanded (a plan must fit H steps,
-        e.g. the episode); the search is then complete only up to that pruning, and an empty
-        stack after a pruned node reports ``BUDGET``, not ``NO_SOLUTION``.
+      horizon: 0, or H > 0: a plan must fit H steps (e.g. the episode). With ``bound`` a node
+        whose depth g plus its makespan lower bound h(Q) = max_i dist_i(Q_i) exceeds H is not
+        expanded, and a successor with g + h > H is recorded but not pushed (LaCAM*'s
+        ``f >= f_goal`` pruning with the bound H + 1 known before the first solution); without
+        ``bound`` only nodes at depth >= H are not expanded. The search is then complete only
+        up to that pruning, and an empty stack after a pruned node reports ``BUDGET``, not
+        ``NO_SOLUTION``.
+      bound: prune with g + h against the horizon (above); False: the depth-only rule.
+      restart_after: 0, or S > 0: after S consecutive expansions of the top node that pushed
+        nothing (every proposal known, in conflict or beyond the bound: the search is stuck
+        in a corner of the configuration space), the start node is pushed again (a *restart*:
+        a new dive from the start's next low-level successor; the stack below and the explored
+        set are kept, so the new dive rewires the old nodes it reaches by a shorter path).
+        Deterministic (lacam3 restarts at random), and completeness is unchanged (restarts
+        pop nothing).
     """
 
     max_nodes: int = 8192
@@ -149,14 +178,18 @@ class LaCAMConfig:
     swap: bool = True
     rewire: bool = True
     horizon: int = 0
+    bound: bool = True
+    restart_after: int = 10
 
     def __post_init__(self):
         for name in ("max_nodes", "max_iterations", "max_length", "probe_window"):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"LaCAMConfig.{name} must be a positive integer, got {value!r}")
-        if not isinstance(self.horizon, (int, np.integer)) or self.horizon < 0:
-            raise ValueError(f"LaCAMConfig.horizon must be an integer >= 0, got {self.horizon!r}")
+        for name in ("horizon", "restart_after"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"LaCAMConfig.{name} must be an integer >= 0, got {value!r}")
         if self.max_iterations >= _CAP or self.max_nodes >= _CAP:
             raise ValueError(f"LaCAMConfig: max_iterations and max_nodes must be < {_CAP}")
 
@@ -217,6 +250,7 @@ class SearchState:
     status: jax.Array  # [B] int32 RUNNING / SOLVED / NO_SOLUTION / BUDGET
     goal_node: jax.Array  # [B] int32 the goal configuration's node once SOLVED
     pruned: jax.Array  # [B] bool some node was not expanded because of the horizon
+    stall: jax.Array  # [B] int32 expansions since the last push, pop or restart
 
 
 # ----------------------------------------------------------------------------- per instance
@@ -620,6 +654,7 @@ def _init_state(prob: Problem, config: LaCAMConfig) -> SearchState:
         status=jnp.full((b,), RUNNING, jnp.int32),
         goal_node=jnp.zeros((b,), jnp.int32),
         pruned=jnp.zeros((b,), bool),
+        stall=jnp.zeros((b,), jnp.int32),
     )
 
 
@@ -638,6 +673,11 @@ def _run(prob: Problem, state: SearchState, limit: jax.Array, config: LaCAMConfi
     agents = jnp.arange(n, dtype=jnp.int32)
     row = (env * (m * n))[:, None] + agents[None]  # [B, N] offsets of node 0's row
     probes = jnp.arange(window, dtype=jnp.int32)
+    hw = prob.blocked.shape[1]
+    horizon, bound = config.horizon, config.horizon > 0 and config.bound
+
+    def lower_bound(cells):  # [B, N] flat cells -> [B] max_i dist_i: the makespan still needed
+        return jnp.max(jnp.take_along_axis(prob.dist, prob.goal_ids * hw + cells, axis=1), axis=1)
 
     def cond(carry):
         st, done = carry
@@ -660,9 +700,18 @@ def _run(prob: Problem, state: SearchState, limit: jax.Array, config: LaCAMConfi
         order = _order(elapsed, prob)
         fixed, exhausted = _constraints(keys, cand, order, k)
         solved = run & at_goal
-        pruned = run & ~at_goal & (g >= config.horizon) if config.horizon > 0 else jnp.zeros_like(run)
+        if bound:
+            pruned = run & ~at_goal & (g + lower_bound(cfg) > horizon)
+        elif horizon > 0:
+            pruned = run & ~at_goal & (g >= horizon)
+        else:
+            pruned = jnp.zeros_like(run)
         pop = run & ~at_goal & (exhausted | pruned)
-        expand = run & ~at_goal & ~exhausted & ~pruned
+        if config.restart_after > 0:
+            restart = run & ~at_goal & ~pop & (st.stall >= config.restart_after)
+        else:
+            restart = jnp.zeros_like(run)
+        expand = run & ~at_goal & ~pop & ~restart
         # Instances that do not expand fix every agent in place: their PIBT search does no step.
         nxt, ok = _successor(prob, cfg, keys, cand, order, jnp.where(expand[:, None], fixed, cfg), width,
                              config.swap)
@@ -701,8 +750,15 @@ def _run(prob: Problem, state: SearchState, limit: jax.Array, config: LaCAMConfi
         nodes = st.nodes + fresh
 
         push = fresh | (found & config.reinsert) | shorter
+        if bound:  # a successor that cannot reach the goals within the horizon is not pushed
+            pushed_depth = jnp.where(fresh | shorter, g + 1, st.depth[env * m + known])
+            late = push & (pushed_depth + lower_bound(nxt) > horizon)
+            push, pruned = push & ~late, pruned | late
+        stall = jnp.where(pop | restart | push, 0, st.stall + expand)
         sp = st.sp - pop
-        stack = st.stack.at[_drop(push, env * s + sp, b * s)].set(jnp.where(fresh, new, known), mode="drop")
+        pushed = jnp.where(restart, 0, jnp.where(fresh, new, known))
+        push = push | restart
+        stack = st.stack.at[_drop(push, env * s + sp, b * s)].set(pushed, mode="drop")
         sp = sp + push
         iterations = st.iterations + run
         status = jnp.where(solved, SOLVED, st.status)
@@ -712,7 +768,7 @@ def _run(prob: Problem, state: SearchState, limit: jax.Array, config: LaCAMConfi
         st = SearchState(configs=configs, elapsed=elapsed_all, parent=parent, depth=depth, birth=birth,
                          counter=counter, table_node=table_node, table_hash=table_hash, stack=stack, sp=sp,
                          nodes=nodes, iterations=iterations, status=status,
-                         goal_node=jnp.where(solved, top, st.goal_node), pruned=any_pruned)
+                         goal_node=jnp.where(solved, top, st.goal_node), pruned=any_pruned, stall=stall)
         return st, done + 1
 
     state, _ = jax.lax.while_loop(cond, body, (state, jnp.int32(0)))

@@ -70,6 +70,7 @@ class LaCAMPlanState:
     length: jax.Array  # [B] int32 steps of the plan usable from paths (0 when none was found)
     status: jax.Array  # [B] int32 lacam status of the last search (lacam.SOLVED, ...)
     expert: pibt.PIBTState  # [B] the PIBT fallback's tie-breaks
+    goals: jax.Array  # [B, N] int32 the goal-set ids the plan leads to (-1 before the first plan)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,14 +81,24 @@ class LaCAMPolicy:
       plan; its makespan must fit the episode to succeed), then each step executes the plan's
       next move; once the plan is done every agent stays on its goal.
     * Lifelong ``lmapf`` (``replan_every=k > 0``): a search to the agents' *current* goals at the
-      first step and again after k executed steps (or when the plan ends sooner); in between it
-      executes the plan's moves. An agent that reached its goal gets its next goal from the env
-      but keeps following the plan (it waits on or moves past its old goal) until the replan.
+      first step and again after k executed steps (or when the plan ends sooner; after a search
+      that found no plan, at the next of those k-step replans, not at every step); in between
+      it executes the plan's moves. Only the environments that need a plan are searched (the
+      others start the batched search on their goals, so it lasts as long as the needed ones).
+      An agent that reached its goal gets its next goal from the env but keeps following the
+      plan (it waits on or moves past its old goal) until the replan. Measured on the POGEMA
+      mazes (``benchmarks/pogema_suite.py --tasks lmapf``) this is below PIBT's throughput.
     * Where no plan was found within the budget (``BUDGET``), or the executed plan is done, or
       the state is not the plan's (never, since plans are conflict-free and the env executes
       them exactly under both collision rules), the step falls back to PIBT
       (:func:`experts.pibt.plan`), which is conflict-free as well. A plan found but longer than
       ``config.max_length`` (``TOO_LONG``) is followed for its first ``max_length`` steps.
+    * ``replan_off_plan=True`` (for expert labels on states another policy visits, e.g. BC in
+      training): it also replans whenever the configuration is not the plan's configuration
+      of this step (the visiting policy left the plan) or some agent's goal is not the plan's
+      (lifelong: a new goal), so each action is the first move of a LaCAM plan from the
+      current configuration to the current goals. After a search that found no plan it waits
+      for the periodic replan (``replan_every``, if > 0); meanwhile the action is PIBT's.
 
     The search runs inside the rollout (a ``lax.cond`` on "some environment needs a plan", so
     the other steps do not pay for it); ``planning=False`` compiles no search: the policy only
@@ -101,42 +112,60 @@ class LaCAMPolicy:
     replan_every: int = 0
     planning: bool = True
     observation_fov: Optional[int] = None
+    replan_off_plan: bool = False
 
     def init(self, keys: jax.Array) -> LaCAMPlanState:
         """No plan yet (``start = -1``) and the PIBT fallback's tie-breaks from ``keys [B]``."""
         b, n, t = keys.shape[0], self.num_agents, self.config.max_length
         return LaCAMPlanState(paths=jnp.zeros((b, t + 1, n, 2), jnp.int32), start=jnp.full((b,), -1, jnp.int32),
                               length=jnp.zeros((b,), jnp.int32), status=jnp.zeros((b,), jnp.int32),
-                              expert=jax.vmap(pibt.init, in_axes=(0, None))(keys, n))
+                              expert=jax.vmap(pibt.init, in_axes=(0, None))(keys, n),
+                              goals=jnp.full((b, n), -1, jnp.int32))
 
-    def with_plans(self, state: LaCAMPlanState, result: lacam.LaCAMResult, time: jax.Array) -> LaCAMPlanState:
+    def with_plans(self, state: LaCAMPlanState, result: lacam.LaCAMResult, time: jax.Array,
+                   goals: Optional[jax.Array] = None) -> LaCAMPlanState:
         """``state`` holding the plans ``result [B]`` (from :func:`experts.lacam.solve`, vmapped),
-        whose ``paths[0]`` is the configuration at env time ``time [B]``."""
+        whose ``paths[0]`` is the configuration at env time ``time [B]``, leading to the goal-set
+        ids ``goals [B, N]`` (kept for ``replan_off_plan``; None leaves the state's)."""
         usable = (result.status == lacam.SOLVED) | (result.status == lacam.TOO_LONG)
         length = jnp.where(usable, jnp.minimum(result.length, self.config.max_length), 0)
         return state.replace(paths=result.paths, start=jnp.asarray(time, jnp.int32), length=length.astype(jnp.int32),
-                             status=result.status)
+                             status=result.status,
+                             goals=state.goals if goals is None else jnp.asarray(goals, jnp.int32))
 
     def act(self, params, env_params, env_states: EnvState, obs, state: LaCAMPlanState, keys: jax.Array,
             params_axis: Optional[int] = None):
         """``(actions [B, N], state, {"lacam_status": [B] int32})``: the plan's move, else PIBT's."""
         t = env_states.time
+        last = state.paths.shape[1] - 1
+
+        def plan_cells(s):  # [B, N, 2] the plan's configuration at this step
+            return jnp.take_along_axis(s.paths, jnp.clip(t - s.start, 0, last)[:, None, None, None], axis=1)[:, 0]
+
         if self.planning:
             elapsed = t - state.start
             need = state.start < 0
-            if self.replan_every > 0:
-                need = need | (elapsed >= self.replan_every) | (elapsed >= state.length)
+            if self.replan_every > 0:  # a failed search (length 0) waits for the periodic replan
+                need = need | (elapsed >= self.replan_every) | ((elapsed >= state.length) & (state.length > 0))
+            if self.replan_off_plan:
+                on_plan = (elapsed <= state.length) & jnp.all(plan_cells(state) == env_states.positions, axis=(1, 2))
+                moved = ~on_plan & (state.length > 0)  # the visitor left a plan (a failed search waits)
+                need = need | moved | jnp.any(state.goals != env_states.goals, axis=1)
 
             def replan(s):
+                # Environments that keep their plan search from their goal configuration instead
+                # (solved at once), so the batched search lasts as long as the needed searches.
+                goal_cells = (jax.vmap(lambda cells, ids: cells[ids])(env_params.goal_cells, env_states.goals)
+                              if params_axis == 0 else env_params.goal_cells[env_states.goals])
+                starts = jnp.where(need[:, None, None], env_states.positions, goal_cells)
                 result = jax.vmap(lacam.solve, in_axes=(params_axis, 0, 0, None))(
-                    env_params, env_states.positions, env_states.goals, self.config)
-                fresh = self.with_plans(s, result, t)
+                    env_params, starts, env_states.goals, self.config)
+                fresh = self.with_plans(s, result, t, env_states.goals)
                 return jax.tree.map(lambda a, b: jnp.where(need.reshape(need.shape + (1,) * (a.ndim - 1)), a, b), fresh, s)
 
             state = jax.lax.cond(jnp.any(need), replan, lambda s: s, state)
         step = t - state.start
-        last = state.paths.shape[1] - 1
-        here = jnp.take_along_axis(state.paths, jnp.clip(step, 0, last)[:, None, None, None], axis=1)[:, 0]
+        here = plan_cells(state)
         follow = (state.start >= 0) & (step < state.length) & jnp.all(here == env_states.positions, axis=(1, 2))
         planned = jax.vmap(lacam.plan_actions)(state.paths, step)
         fallback, _ = jax.vmap(pibt.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state.expert)

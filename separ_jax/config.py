@@ -30,6 +30,7 @@ import types
 import typing
 from typing import Any
 
+from env import mazegen
 from env.errors import InputError
 from env.types import COLLISION_RULES, GOAL_REWARDS, REWARD_MODES, TASKS, EnvConfig
 from separ_jax.model.config import PRESETS as MODEL_PRESETS
@@ -51,6 +52,10 @@ class EnvSettings(EnvConfig):
       max_steps: fixed episode length in steps (training default 128); episodes are truncated,
         not terminated, there.
       map: preset name or map file (see :func:`env.map_specs.load_map`); training only.
+        ``generated:FAMILY`` (``mazes``, ``random``; no seed) trains on a stream of generated
+        maps, a fresh one every chunk, seeded by ``seed`` and the chunk's first iteration
+        (:mod:`env.mazegen`, :mod:`separ_jax.train`); ``generated:FAMILY:SEED`` is one such map.
+        Generated maps have no pickup or drop-off cells: use ``task`` ``lmapf`` or ``mapf``.
       fov: observation side m (odd, >= 5); training only (the observer's, not the env's).
     """
 
@@ -146,6 +151,11 @@ class LossSettings:
       advantage: ``per_agent`` (SPEC §6: agent i's ratio weighted by the GAE of its own reward
         under ``env.reward_mode`` with its own value, normalised over the batch) or ``joint``
         (the mean over agents of those advantages, every agent weighted by the team's).
+      expert: the BC teacher: ``pibt`` (one-step PIBT) or ``lacam`` (``env.task`` mapf/lmapf
+        only): the label of a state is the first move of a LaCAM plan from its configuration
+        to the current goals, replanned when the configuration leaves the plan or a goal
+        changes, PIBT where no plan was found (:class:`separ_jax.train.LaCAMLabelled`). The
+        decoding order ``commit`` stays PIBT's.
     """
 
     rl_weight: float = 1.0
@@ -155,6 +165,7 @@ class LossSettings:
     bc_source: str = "visited"
     order: str = "commit"
     advantage: str = "per_agent"
+    expert: str = "pibt"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +182,12 @@ class TrainConfig:
       eval_episodes: greedy evaluation episodes after training (0: none).
       devices: data-parallel devices the environment batch is split over (1: no sharding,
         0: every device; see :mod:`separ_jax.parallel`). ``num_envs`` must be divisible by it.
+      init_from: a trained policy whose network starts this run ("" = a fresh initialisation):
+        a run directory, a checkpoint or policy file, or ``pretrained:NAME``. Its model
+        (``model.*`` and ``env.fov``) must equal this run's; the parameters and the value
+        normaliser's moments are taken, the optimiser, environments and key start fresh. For a
+        curriculum (train at 32 agents, then from that policy at 128). Read at the start of a
+        fresh run only (a resumed run continues its own checkpoint).
     """
 
     seed: int = 0
@@ -181,6 +198,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     eval_episodes: int = 16
     devices: int = 1
+    init_from: str = ""
     env: EnvSettings = EnvSettings()
     model: ModelSettings = ModelSettings()
     ppo: PPOSettings = PPOSettings()
@@ -192,6 +210,7 @@ class TrainConfig:
 ORDERS = ("index", "random", "priority", "commit")
 BC_SOURCES = ("visited", "expert", "both")
 ADVANTAGES = ("per_agent", "joint")
+EXPERTS = ("pibt", "lacam")
 
 # Choice-valued keys. The env's lists are env/types.py's (EnvConfig also checks them itself);
 # the model presets are the model's own.
@@ -203,6 +222,7 @@ CHOICES = {
     "loss.bc_source": BC_SOURCES,
     "loss.order": ORDERS,
     "loss.advantage": ADVANTAGES,
+    "loss.expert": EXPERTS,
     "model.preset": tuple(MODEL_PRESETS),
 }
 # Range checks of the training keys; ``env.*`` values are checked by EnvConfig.__post_init__.
@@ -320,6 +340,14 @@ def _validate(config: TrainConfig) -> None:
         raise InputError(f"config: num_envs ({config.num_envs}) must be divisible by ppo.minibatches ({config.ppo.minibatches})")
     if config.loss.rl_weight == 0 and config.loss.bc_weight == 0 and config.loss.bc_weight_final == 0:
         raise InputError("config: loss.rl_weight and loss.bc_weight are both 0: nothing to learn")
+    if config.loss.expert == "lacam" and config.env.task not in ("mapf", "lmapf"):
+        raise InputError(f"config: loss.expert = lacam needs env.task mapf or lmapf (LaCAM plans every agent to "
+                         f"its goal), got {config.env.task!r}")
+    if config.env.map.startswith(mazegen.PREFIX):  # a generated map or stream: its grammar, no I/O
+        try:
+            mazegen.parse_spec(config.env.map)
+        except InputError as e:
+            raise InputError(f"config: env.map: {e}") from None
 
 
 def _env_error(error: InputError) -> InputError:

@@ -13,7 +13,8 @@ directory; the other processes take its decisions and its starting state, and jo
 of the state at each checkpoint.
 
 The driver runs ``config.chunk`` iterations per call of the jitted chunk, so each chunk length
-compiles once; it checkpoints at the first chunk boundary at or after every
+compiles once (with ``env.map = generated:FAMILY`` each chunk on its own generated map, seeded by
+the run's seed and the chunk's first iteration: :mod:`separ_jax.train`); it checkpoints at the first chunk boundary at or after every
 ``checkpoint_every`` iterations and at the end. A run killed at any moment resumes from its last
 checkpoint (``resume=True``) and continues exactly as if uninterrupted: the checkpoint holds the
 parameters, optimiser state, environment and LSTM states and the PRNG key, and metrics lines
@@ -55,6 +56,7 @@ import time
 import jax
 import numpy as np
 
+from env import mazegen
 from env.errors import InputError
 from separ_jax import checkpoint, multihost
 from separ_jax.config import TrainConfig, flatten, from_dict, to_toml
@@ -96,7 +98,7 @@ def _same_run(a: TrainConfig, b: TrainConfig) -> bool:
 def _compiled_part(config: TrainConfig) -> TrainConfig:
     """``config`` without the fields only the driver reads (run length, checkpoint and evaluation
     cadence, the seed of the initial state): two configs equal here compile the same chunk."""
-    return dataclasses.replace(config, iterations=1, checkpoint_every=1, eval_episodes=0, seed=0)
+    return dataclasses.replace(config, iterations=1, checkpoint_every=1, eval_episodes=0, seed=0, init_from="")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,10 +222,12 @@ def plan_run(config: TrainConfig, out_dir: str, resume: bool = False, force: boo
         if run_dir.is_run and not force:
             raise InputError(f"{out_dir}: holds a run already (pass --resume to continue it, --force to start it over, "
                              f"or another --out)")
+        _check_init_from(config)
         return RunPlan(run_dir, False, force, 0)
     if not run_dir.is_run:
         raise InputError(f"{out_dir}: --resume but this is not a run directory (no {MARKER} marker, no checkpoint)")
     if not run_dir.has_checkpoint:
+        _check_init_from(config)
         return RunPlan(run_dir, True, False, 0)  # killed before its first checkpoint: start clean
     ckpt_path = os.path.join(out_dir, checkpoint.FILENAME)
     meta = checkpoint.read_meta(ckpt_path)
@@ -307,6 +311,8 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
     def start():  # on process 0: shapes checked before anything is written
         if resume and plan.run_dir.has_checkpoint:
             return checkpoint.load(ckpt_path, runner)[0], plan.done
+        if config.init_from:  # a fresh start from a trained network (a curriculum stage)
+            return _init_from(config, runner), plan.done
         return runner, plan.done
 
     started = multihost.on_writer(start)  # every process calls it; None off process 0
@@ -335,7 +341,10 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
     while done < total:
         length = min(config.chunk, total - done)
         t0 = time.perf_counter()
-        new_runner, chunk_metrics = trainer.run_chunk(runner, length)
+        # A map stream (env.map = generated:FAMILY, separ_jax.train) trains each chunk on the map
+        # of the run's seed and the chunk's first iteration: a resumed run meets the same maps.
+        stream = {} if getattr(trainer, "map_stream", None) is None else {"map_seed": mazegen.stream_seed(config.seed, done)}
+        new_runner, chunk_metrics = trainer.run_chunk(runner, length, **stream)
         chunk_metrics = jax.device_get(chunk_metrics)
         seconds = time.perf_counter() - t0
         rows = []
@@ -365,21 +374,93 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
     return RunResult(out_dir=out_dir, iterations=done, seconds=time.perf_counter() - t_start, last_metrics=last, runner=runner)
 
 
-def load_policy(path: str):
-    """``(config, params)`` of a checkpoint file or run directory, shape-checked.
+# A policy file's metadata ``kind``: the network alone (see :func:`save_policy`), not a run's state.
+POLICY_KIND = "separ-jax-policy-v1"
+# The config fields that make two networks interchangeable (init_from checks them).
+_MODEL_KEYS_PREFIX = "model."
 
-    A missing or corrupt file, metadata without a ``config`` object, a config that does not
-    validate, or arrays of another shape are one-line InputErrors naming the file.
 
-    The config comes back with ``devices = 1``: a policy trained data-parallel is evaluated on
-    one device, also on a machine with fewer devices than it was trained on.
-    """
+def _policy_tree(runner):
+    """What a policy file holds: the parameters and the value normaliser's moments."""
+    return {"params": runner.params, "value_stats": runner.value_stats}
+
+
+def _read_policy(path: str):
+    """``(config, tree, meta)`` of a checkpoint file, run directory, policy file or
+    ``pretrained:NAME``: ``tree`` = ``{"params", "value_stats"}``, shape-checked against the
+    recorded config's model."""
+    from separ_jax import pretrained
     from separ_jax.train import Trainer
 
+    if pretrained.is_pretrained(path):
+        path = pretrained.path(path)
     ckpt = os.path.join(path, checkpoint.FILENAME) if os.path.isdir(path) else path
     meta = checkpoint.read_meta(ckpt)
     config = dataclasses.replace(_checkpoint_config(meta, ckpt), devices=1)
     trainer = Trainer(config)
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))  # shapes only: nothing is computed
-    runner, meta = checkpoint.load(ckpt, template)
-    return config, runner.params
+    if meta.get("kind") == POLICY_KIND:
+        tree, meta = checkpoint.load(ckpt, _policy_tree(template))
+    else:
+        runner, meta = checkpoint.load(ckpt, template)
+        tree = _policy_tree(runner)
+    return config, tree, meta
+
+
+def load_policy(path: str):
+    """``(config, params)`` of a trained policy, shape-checked.
+
+    ``path`` is a run directory, a training checkpoint, a policy file (:func:`save_policy`) or
+    ``pretrained:NAME`` (a policy shipped in the package, :mod:`separ_jax.pretrained`).
+    A missing or corrupt file, an unknown pretrained name, metadata without a ``config``
+    object, a config that does not validate, or arrays of another shape are one-line
+    InputErrors naming the file.
+
+    The config comes back with ``devices = 1``: a policy trained data-parallel is evaluated on
+    one device, also on a machine with fewer devices than it was trained on.
+    """
+    config, tree, _ = _read_policy(path)
+    return config, tree["params"]
+
+
+def save_policy(path: str, source: str, extra_meta: dict | None = None) -> dict:
+    """Writes the policy of ``source`` (a run directory or checkpoint) to ``path`` atomically:
+    the network's parameters and value moments only, with the training config and iteration
+    (and ``extra_meta``) in its metadata. The file loads wherever a checkpoint does
+    (:func:`load_policy`, ``separ eval --checkpoint``, ``init_from``). Returns the metadata."""
+    config, tree, meta = _read_policy(source)
+    out = {"kind": POLICY_KIND, "config": flatten(config), "iteration": meta.get("iteration", 0)}
+    out.update(extra_meta or {})
+    checkpoint.save(path, tree, out)
+    return out
+
+
+def _check_init_from(config: TrainConfig) -> None:
+    """Reads only metadata: ``config.init_from`` (if set) is a policy whose model equals
+    ``config``'s (``model.*``, ``env.fov``, ``ppo.value_norm``), else one InputError line: its
+    arrays would not fit or would mean something else. The arrays' shapes are checked when
+    :func:`_init_from` loads them."""
+    if not config.init_from:
+        return
+    from separ_jax import pretrained
+
+    try:
+        path = pretrained.path(config.init_from) if pretrained.is_pretrained(config.init_from) else config.init_from
+        ckpt = os.path.join(path, checkpoint.FILENAME) if os.path.isdir(path) else path
+        source = _checkpoint_config(checkpoint.read_meta(ckpt), ckpt)
+    except InputError as e:
+        raise InputError(f"init_from: {e}") from None
+    mine, theirs = flatten(config), flatten(source)
+    keys = [k for k in mine if k.startswith(_MODEL_KEYS_PREFIX)] + ["env.fov", "ppo.value_norm"]
+    differ = [f"{k} = {theirs.get(k)!r} there, {mine[k]!r} here" for k in keys if theirs.get(k) != mine[k]]
+    if differ:
+        raise InputError(f"init_from {config.init_from}: another network ({'; '.join(differ)})")
+
+
+def _init_from(config: TrainConfig, runner):
+    """``runner`` with the network (parameters, value moments) of ``config.init_from``
+    (checked by :func:`_check_init_from`; a fresh optimiser, environments and key)."""
+    _check_init_from(config)
+    _, tree, _ = _read_policy(config.init_from)
+    params = jax.tree.map(lambda x: np.asarray(x), tree["params"])
+    return runner.replace(params=params, value_stats=tree["value_stats"])

@@ -31,11 +31,23 @@ reached only through :class:`separ_jax.model.api.SeparModel`. One iteration:
 
 The map constants and observation tables are arguments of the compiled chunk, not constants
 baked into it.
+
+**Streams of generated maps.** With ``env.map = "generated:FAMILY"`` (no seed; :mod:`env.mazegen`)
+every chunk trains on a fresh generated map: the chunk that starts at iteration ``i`` of a run
+seeded ``s`` plays ``generated:FAMILY:stream_seed(s, i)`` laid out by :func:`env.mazegen.stream_map`
+(padded to one shape, start and goal sets of one size, corridor tables padded to one count), so
+the chunk compiles once for all maps. The chunk begins by resetting both rollout streams onto
+its map (:meth:`Trainer.switch_map`: agents of the previous map would stand on its cells). The
+maps follow from the run's seed and the chunk's first iteration alone, so a resumed run meets
+the maps of the uninterrupted one. Why a map per chunk and not per environment: one map per
+compiled call keeps every program of the trainer as it is (the decoder's geometry and the
+losses read one ``[H, W]`` map); the environments of a chunk share it.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -43,10 +55,13 @@ import optax
 from flax import struct
 from jax.sharding import NamedSharding, PartitionSpec
 
+from env import mazegen
 from env.environment import Environment
 from env.map_specs import load_map
 from env.observation import make_observation_tables, observe_batch
 from env.rollout import RolloutState, StepRecord, make_rollout, reset_streams
+from experts import lacam
+from experts.policies import LaCAMPlanState, LaCAMPolicy
 from separ_jax import losses, parallel
 from separ_jax.config import TrainConfig
 from separ_jax.model.api import SeparModel
@@ -118,6 +133,67 @@ def transition_of(step: StepRecord) -> Transition:
     )
 
 
+LACAM_LABEL_ITERATIONS = 512
+"""``loss.expert = lacam``: the node and iteration budget of each labelling search."""
+LACAM_LABEL_REPLAN_EVERY = 16
+"""``loss.expert = lacam``: steps after which a failed (or old) labelling search is repeated."""
+
+
+@struct.dataclass
+class LaCAMLabelledState:
+    """:class:`separ_jax.policy.SeparState`'s fields (``[B]`` leading axis) plus the labeller's plans."""
+
+    expert: Any  # pibt.PIBTState [B, N] tie-breaks of the episode
+    carry: Any  # LSTMCarry [B, N, L]
+    reset: jax.Array  # [B, N] bool: the next observation starts an episode
+    lacam: LaCAMPlanState  # [B] the LaCAM labeller's current plans
+
+
+@dataclasses.dataclass(frozen=True)
+class LaCAMLabelled:
+    """A :class:`SeparPolicy` whose BC labels (``extras["expert_actions"] [B, N]``) come from LaCAM
+    (``loss.expert = lacam``), and in ``expert`` mode its actions too.
+
+    The labeller is :class:`experts.policies.LaCAMPolicy` with ``replan_off_plan``: the label of
+    a state is the first move of a LaCAM plan (``LACAM_LABEL_ITERATIONS`` iterations, no
+    horizon) from the state's configuration to its current goals, planned again whenever the
+    visited configuration is not the plan's or a goal changed, PIBT where the search found no
+    plan (then searched again after ``LACAM_LABEL_REPLAN_EVERY`` steps). Everything else
+    (decoding order, log-probs, values, the LSTM carry) is the inner policy's.
+    """
+
+    inner: SeparPolicy
+    labeller: LaCAMPolicy
+
+    @property
+    def observation_fov(self) -> Optional[int]:
+        return self.inner.observation_fov
+
+    @staticmethod
+    def for_env(inner: SeparPolicy, max_steps: int) -> "LaCAMLabelled":
+        config = lacam.LaCAMConfig(max_nodes=LACAM_LABEL_ITERATIONS, max_iterations=LACAM_LABEL_ITERATIONS,
+                                   max_length=max_steps)
+        return LaCAMLabelled(inner, LaCAMPolicy(inner.num_agents, config, replan_every=LACAM_LABEL_REPLAN_EVERY,
+                                                replan_off_plan=True))
+
+    def init(self, keys: jax.Array) -> LaCAMLabelledState:
+        s = self.inner.init(keys)
+        return LaCAMLabelledState(expert=s.expert, carry=s.carry, reset=s.reset, lacam=self.labeller.init(keys))
+
+    def act(self, params, env_params, env_states, obs, state: LaCAMLabelledState, keys: jax.Array,
+            params_axis: Optional[int] = None):
+        """``(actions [B, N], state, extras)`` as :meth:`SeparPolicy.act`, with LaCAM's labels."""
+        actions, inner, extras = self.inner.act(params, env_params, env_states, obs, state, keys, params_axis)
+        labels, plans, _ = self.labeller.act(None, env_params, env_states, None, state.lacam, keys, params_axis)
+        if self.inner.mode == "expert":
+            actions = labels
+        new = LaCAMLabelledState(expert=inner.expert, carry=inner.carry, reset=inner.reset, lacam=plans)
+        return actions, new, {**extras, "expert_actions": labels}
+
+    def bootstrap_values(self, params, obs: jax.Array, state) -> jax.Array:
+        return self.inner.bootstrap_values(params, obs, state)
+
+
 def bc_weight_at(config: TrainConfig, iteration: jax.Array) -> jax.Array:
     """Linear schedule from ``bc_weight`` to ``bc_weight_final`` over ``bc_decay_iterations``."""
     loss = config.loss
@@ -151,13 +227,21 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, grid_map=None):
         self.config = config
+        # env.map = generated:FAMILY: a stream of generated maps (module docstring); its map of
+        # iteration 0 fixes the shapes and is the map of iteration() and make_train.
+        self.map_stream = mazegen.parse_spec(config.env.map)[0] if mazegen.is_stream(config.env.map) else None
+        if grid_map is None and self.map_stream is not None:
+            grid_map = mazegen.stream_map(self.map_stream, mazegen.stream_seed(config.seed, 0))
         self.grid_map = grid_map if grid_map is not None else load_map(config.env.map)
         self.env = Environment(self.grid_map, config.env.env_config())
-        self.tables = make_observation_tables(self.env)
+        self.tables = self._tables(self.env)
         self.model = SeparModel(config.model.model_config(config.env.fov))
         n, fov = config.env.num_agents, config.env.fov
         self.behaviour = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="sample", labels=True)
         self.expert_driven = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="expert", labels=True)
+        if config.loss.expert == "lacam":  # BC labels (and the expert stream's moves) from LaCAM
+            self.behaviour = LaCAMLabelled.for_env(self.behaviour, config.env.max_steps)
+            self.expert_driven = LaCAMLabelled.for_env(self.expert_driven, config.env.max_steps)
         self.rollout = make_rollout(self.env, self.behaviour, config.rollout_steps, auto_reset=True,
                                     emit=transition_of, bootstrap=True)
         self.expert_rollout = make_rollout(self.env, self.expert_driven, config.rollout_steps, auto_reset=True,
@@ -348,13 +432,71 @@ class Trainer:
         return self.learn(runner, self.collect(runner, env_params, tables), env_params.obstacles)
 
     def _run_chunk(self, runner: RunnerState, env_params, tables, length: int):
-        """``length`` iterations in one ``lax.scan`` (jitted as :attr:`run_chunk`, length static)."""
+        """``length`` iterations in one ``lax.scan`` (jitted as :attr:`run_chunk`, length static);
+        a map stream first resets the rollout streams onto the chunk's map."""
+        if self.map_stream is not None:
+            runner = self.switch_map(runner, env_params)
         return jax.lax.scan(lambda r, _: self.iteration(r, env_params, tables), runner, None, length=length)
 
-    def run_chunk(self, runner: RunnerState, length: int) -> tuple[RunnerState, dict]:
+    def run_chunk(self, runner: RunnerState, length: int, map_seed: int | None = None) -> tuple[RunnerState, dict]:
         """``length`` iterations as one compiled program (one compile per ``length``); metrics
-        are ``[length]`` arrays per name."""
-        return self._chunk(runner, self.env.params, self.tables, length)
+        are ``[length]`` arrays per name.
+
+        A map stream trains on map ``map_seed`` of its family (the driver passes
+        ``mazegen.stream_seed(run seed, first iteration of the chunk)``; default: that of this
+        trainer's config seed and ``runner.iteration``, read from the device). Otherwise
+        ``map_seed`` must be None.
+        """
+        if self.map_stream is None:
+            if map_seed is not None:
+                raise ValueError(f"run_chunk: map_seed given but {self.config.env.map} is not a map stream")
+            return self._chunk(runner, self.env.params, self.tables, length)
+        if map_seed is None:
+            it = runner.iteration  # replicated: any one shard holds it (also on several hosts)
+            iteration = int(jax.device_get(it.addressable_data(0) if hasattr(it, "addressable_data") else it))
+            map_seed = mazegen.stream_seed(self.config.seed, iteration)
+        env_params, tables = self.stream_params(map_seed)
+        return self._chunk(runner, env_params, tables, length)
+
+    # ------------------------------------------------------------------ map streams
+    def _tables(self, env: Environment):
+        """Observation tables of ``env``'s map; a stream's padded to the family's corridor bound."""
+        if self.map_stream is None:
+            return make_observation_tables(env)
+        return make_observation_tables(env, num_corridors=mazegen.max_corridors(self.map_stream))
+
+    def stream_params(self, map_seed: int):
+        """``(EnvParams, ObservationTables)`` of the stream's map ``map_seed`` (host build, about
+        10-20 ms for a maze), shaped like this trainer's own, so the compiled chunk takes them
+        without recompiling.
+
+        Raises:
+          ValueError: not a map stream. RuntimeError: the map's constants do not line up.
+        """
+        if self.map_stream is None:
+            raise ValueError(f"stream_params: {self.config.env.map} is not a map stream")
+        env = Environment(mazegen.stream_map(self.map_stream, map_seed), self.config.env.env_config())
+        params, tables = env.params, self._tables(env)
+        shapes = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
+        if shapes((params, tables)) != shapes((self.env.params, self.tables)):
+            raise RuntimeError(f"stream_params: map {map_seed} of {self.map_stream} has other shapes than the stream's")
+        return params, tables
+
+    def switch_map(self, runner: RunnerState, env_params) -> RunnerState:
+        """``runner`` with both rollout streams restarted on the map of ``env_params`` (pure).
+
+        Every environment starts a fresh episode (starts and goals drawn on the new map, LSTM
+        carries reset); parameters, optimiser state, iteration and value statistics are kept.
+        The keys come from splitting ``runner.key``. Learning loses nothing: each iteration's
+        advantages are bootstrapped at the end of its own rollout.
+        """
+        key, k_pol, k_exp = jax.random.split(runner.key, 3)
+        b = self.config.num_envs
+        return runner.replace(
+            policy=reset_streams(self.env, self.behaviour, k_pol, b, env_params),
+            expert=reset_streams(self.env, self.expert_driven, k_exp, b, env_params),
+            key=key,
+        )
 
 
 def make_train(config: TrainConfig):
@@ -363,6 +505,8 @@ def make_train(config: TrainConfig):
     ``key`` is a raw ``uint32[2]`` key; ``metrics`` holds ``[K]`` arrays per metric name.
     The function builds its state inside, so it runs on one device whatever ``devices`` says;
     for data-parallel runs use :class:`Trainer` (``place`` + ``run_chunk``) or the driver.
+    A map stream (``env.map = generated:FAMILY``) trains on its map of iteration 0 throughout:
+    one scan has one map; the driver switches maps between chunks.
     """
     trainer = Trainer(config)
 

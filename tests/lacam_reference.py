@@ -8,7 +8,8 @@ children are queued when the node is dequeued) where the JAX code decodes the k-
 from a counter. The successor generator is the recursive reference PIBT of
 ``tests/pibt_reference.py`` with the constrained agents assigned first, as py-lacam's
 ``configuration_generator`` does (a constraint in vertex or swap conflict, or a PIBT root call
-that fails, means "no configuration").
+that fails, means "no configuration"). The g + h bound against the horizon and the restarts
+after ``restart_after`` stalled expansions follow the rules in ``LaCAMConfig``'s docstring.
 
     ref = ReferenceLaCAM.from_params(env.params, max_nodes=1000, max_iterations=2000)
     out = ref.solve(starts, goals)   # {"status", "paths", "length", "nodes", "iterations"}
@@ -150,12 +151,14 @@ class ReferenceLaCAM:
     """LaCAM over one map; build once from the map constants, then :meth:`solve` per instance."""
 
     def __init__(self, obstacles, distances, goal_cells, cell_goal, max_nodes: int, max_iterations: int,
-                 reinsert: bool = False, swap: bool = True, rewire: bool = True, horizon: int = 0):
+                 reinsert: bool = False, swap: bool = True, rewire: bool = True, horizon: int = 0,
+                 bound: bool = True, restart_after: int = 10):
         self.pibt = (_SwapPIBT if swap else ReferencePIBT)(obstacles, distances, goal_cells, cell_goal, tiebreak="path")
         self.distances = np.asarray(distances)
         self.goal_cells = np.asarray(goal_cells)
         self.max_nodes, self.max_iterations, self.reinsert = max_nodes, max_iterations, reinsert
-        self.rewire, self.horizon = rewire, horizon
+        self.rewire, self.horizon, self.bound = rewire, horizon, bound and horizon > 0
+        self.restart_after = restart_after
 
     @classmethod
     def from_params(cls, params, **kw) -> "ReferenceLaCAM":
@@ -212,9 +215,18 @@ class ReferenceLaCAM:
         rank = [0] * n
         for r, i in enumerate(sorted(range(n), key=lambda i: (-d0[i], i))):
             rank[i] = n - 1 - r
+        goal_ids = self.goal_ids
+
+        def h(q):  # the makespan lower bound: the farthest agent's distance to its goal
+            return max(int(self.distances[g][v]) for g, v in zip(goal_ids, q))
+
+        def late(depth, q):  # with the bound: q at this depth cannot reach the goals within the horizon
+            return self.bound and depth + h(q) > self.horizon
+
         root = _High(tuple(starts), None, 0, [0] * n, rank)
         open_, explored = [root], {root.config: root}
         iterations, pruned = 0, False
+        stall = 0  # expansions since the last push, pop or restart
 
         def out(status, node=None):
             paths = None
@@ -234,13 +246,22 @@ class ReferenceLaCAM:
             node = open_[-1]
             if node.config == goal:
                 return out(SOLVED, node)
-            cut = self.horizon > 0 and node.depth >= self.horizon
+            if self.bound:
+                cut = node.config != goal and late(node.depth, node.config)
+            else:
+                cut = self.horizon > 0 and node.depth >= self.horizon
             if not node.tree or cut:
                 pruned = pruned or cut
                 open_.pop()
+                stall = 0
                 if not open_:
                     return out(BUDGET if pruned else NO_SOLUTION)
                 continue
+            if self.restart_after and stall >= self.restart_after:  # stuck: dive again from the start
+                open_.append(root)
+                stall = 0
+                continue
+            stall += 1
             low = node.tree.popleft()
             if len(low.who) < n:
                 i = node.order[len(low.who)]
@@ -253,16 +274,24 @@ class ReferenceLaCAM:
                 known = explored[q]
                 if self.rewire and node.depth + 1 < known.depth:
                     known.parent, known.depth = node, node.depth + 1
+                elif not self.reinsert:
+                    continue
+                if late(known.depth, q):
+                    pruned = True
+                else:
                     open_.append(known)
-                elif self.reinsert:
-                    open_.append(known)
+                    stall = 0
                 continue
             if len(explored) >= self.max_nodes:
                 return out(BUDGET)
             elapsed = [0 if q[i] == goal[i] else node.elapsed[i] + 1 for i in range(n)]
             new = _High(q, node, node.depth + 1, elapsed, rank)
             explored[q] = new
-            open_.append(new)
+            if late(new.depth, q):
+                pruned = True
+            else:
+                open_.append(new)
+                stall = 0
 
 
 def check_plan(obstacles, paths, starts, goal_cells) -> None:

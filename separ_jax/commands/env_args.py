@@ -37,7 +37,10 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Iterator, Sequence
 
-MAP_HELP = "a warehouse preset name, a MovingAI .map file, a grid .txt file, FILE.yaml:NAME or a .npy array"
+MAP_HELP = (
+    "a warehouse preset name, a MovingAI .map file, a grid .txt file, FILE.yaml:NAME, a .npy array or "
+    "generated:FAMILY[:SEED] (FAMILY mazes or random; env/mazegen.py)"
+)
 
 
 class LazyChoices(Sequence):

@@ -6,6 +6,8 @@ import argparse
 import json
 import math
 
+from separ_jax.commands.env_args import MAP_HELP
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -19,7 +21,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "map",
         metavar="MAP",
-        help="a warehouse preset name, a MovingAI .map file, a grid .txt file, FILE.yaml:NAME or a .npy array",
+        help=MAP_HELP,
     )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(run=run)

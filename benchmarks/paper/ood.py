@@ -1,0 +1,124 @@
+"""Out-of-distribution maps: a policy trained on ``warehouse_large`` on ``warehouse_huge``,
+``warehouse_huge2`` and ``warehouse_huge3``, normalised by PIBT (the paper's Fig. "ood", which
+normalises by LaCAM2; PIBT is the planner this repository ships for MAPD).
+
+For each map and N, SePar (greedy, as trained) and PIBT play the same ``episodes`` MAPD
+instances (the keys of ``seed``); ``separ_over_pibt`` = SePar's throughput / PIBT's (goals
+reached per step, pickups and drop-offs, the environment's own metric).
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Callable, Optional
+
+from .common import (AGENTS_RANGE, EPISODES_RANGE, SEED_RANGE, STEPS_RANGE, TrainedPolicy, check_counts, evaluate_on,
+                     load_trained, mapd_env, md_table, pibt_runner, pick, ratio, separ_runner)
+from . import plotting
+
+NAME = "ood"
+MAPS = ("warehouse_huge", "warehouse_huge2", "warehouse_huge3")
+DEFAULT_CHECKPOINT = "pretrained:warehouse_large"
+FULL = {"maps": list(MAPS), "agents": [32, 64, 128, 256, 512], "steps": 2000, "episodes": 5}
+QUICK = {"maps": ["warehouse_huge", "warehouse_huge3"], "agents": [32], "steps": 64, "episodes": 1}
+PAPER = ("SePar paper: trained on warehouse_small / warehouse_large, normalised by LaCAM2 on the huge maps; "
+         "well above SCRIMP, a notable gap to LaCAM2, weakest on warehouse_huge3 (a different layout)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The experiment's own flags."""
+    p.add_argument("--maps", nargs="+", metavar="MAP",
+                   help=f"maps (default {' '.join(FULL['maps'])}; --quick {' '.join(QUICK['maps'])})")
+    p.add_argument("--agents", type=int, nargs="+", metavar="N",
+                   help=f"agent counts (default {FULL['agents']}; --quick {QUICK['agents']})")
+    p.add_argument("--steps", type=int, metavar="T",
+                   help=f"steps per episode (default {FULL['steps']}; --quick {QUICK['steps']})")
+    p.add_argument("--episodes", type=int, metavar="B",
+                   help=f"instances per (map, N) (default {FULL['episodes']}; --quick {QUICK['episodes']})")
+    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, metavar="SPEC",
+                   help=f"the trained policy (default {DEFAULT_CHECKPOINT})")
+
+
+def settings(args: argparse.Namespace) -> dict:
+    """The run's settings from the flags (``--quick`` defaults where a flag is absent), checked."""
+    base = QUICK if args.quick else FULL
+    return {"maps": list(dict.fromkeys(pick(args.maps, base["maps"]))),
+            "agents": check_counts("--agents", pick(args.agents, base["agents"]), *AGENTS_RANGE),
+            "steps": check_counts("--steps", pick(args.steps, base["steps"]), *STEPS_RANGE)[0],
+            "episodes": check_counts("--episodes", pick(args.episodes, base["episodes"]), *EPISODES_RANGE)[0],
+            "seed": check_counts("--seed", args.seed, *SEED_RANGE)[0], "checkpoint": args.checkpoint}
+
+
+def execute(args: argparse.Namespace, log: Callable = lambda *_: None) -> dict:
+    """Loads the checkpoint, then :func:`run`."""
+    s = settings(args)
+    return run(load_trained(s["checkpoint"]), s["maps"], s["agents"], s["steps"], s["episodes"], s["seed"], log)
+
+
+def run(policy: TrainedPolicy, maps: list[str], agents: list[int], steps: int, episodes: int, seed: int = 0,
+        log: Callable = lambda *_: None) -> dict:
+    """The experiment (see the module docstring).
+
+    Returns the JSON object: ``settings``, ``policy`` (:meth:`TrainedPolicy.describe`), ``rows``
+    (one per map x N x policy in ``separ_greedy``, ``pibt``: ``throughput`` [goals/step],
+    ``throughput_std``, ``deliveries_per_step``, ``collisions``, ``blocked_per_agent_step``,
+    ``episodes``, ``wall_s``), ``normalised`` (one per map x N: ``separ_over_pibt``), ``anchors``, ``paper``.
+    """
+    import jax
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    rows, normalised, grids = [], [], {}
+    for map_name in maps:
+        for n in agents:
+            log(f"  {map_name} N={n}")
+            env = mapd_env(policy, map_name, n, steps, grids)
+            results = evaluate_on(env, {"separ_greedy": separ_runner(policy, env, True), "pibt": pibt_runner(env)},
+                                  keys, log)
+            for name, m in results.items():
+                rows.append({"map": map_name, "agents": n, "policy": name, "throughput": m["throughput"],
+                             "throughput_std": m["throughput_std"], "deliveries_per_step": m["deliveries_per_step"],
+                             "collisions": m["collisions"], "blocked_per_agent_step": m["blocked_per_agent_step"],
+                             "episodes": m["episodes"], "wall_s": m["wall_s"]})
+            normalised.append({"map": map_name, "agents": n, "separ_over_pibt":
+                               ratio(results["separ_greedy"]["throughput"], results["pibt"]["throughput"])})
+    return {
+        "experiment": NAME,
+        "settings": {"maps": maps, "agents": agents, "steps": steps, "episodes": episodes, "seed": seed, "task": "mapd",
+                     "metric": "separ_over_pibt: SePar's greedy throughput / PIBT's on the same instances "
+                               "(goals reached per step, pickups and drop-offs)"},
+        "policy": policy.describe(),
+        "rows": rows,
+        "normalised": normalised,
+        "anchors": {"available": False, "reason": "../shared/anchors has no rows for the warehouse_huge maps"},
+        "paper": PAPER,
+    }
+
+
+def markdown(result: dict) -> str:
+    """The result as Markdown: SePar / PIBT per map (rows) and N (columns), then the throughputs."""
+    s, p = result["settings"], result["policy"]
+    norm = {(r["map"], r["agents"]): r["separ_over_pibt"] for r in result["normalised"]}
+    tp = {(r["map"], r["agents"], r["policy"]): r["throughput"] for r in result["rows"]}
+    pct = lambda x: "-" if x is None else f"{100 * x:.0f}%"
+    out = [f"# Out-of-distribution maps: SePar / PIBT ({s['steps']} steps, {s['episodes']} instance(s), "
+           f"seed {s['seed']})", "",
+           f"Policy: `{p['spec']}` (trained on {p['trained_map']}, {p['trained_agents']} agents, {p['trained_task']}).",
+           "", md_table(["map"] + [f"N={n}" for n in s["agents"]],
+                        [[m] + [pct(norm.get((m, n))) for n in s["agents"]] for m in s["maps"]]), "",
+           "Goals per step (SePar greedy / PIBT):", "",
+           md_table(["map"] + [f"N={n}" for n in s["agents"]],
+                    [[m] + [f"{tp[(m, n, 'separ_greedy')]:.3f} / {tp[(m, n, 'pibt')]:.3f}" for n in s["agents"]]
+                     for m in s["maps"]]),
+           "", f"Published baselines: {result['anchors']['reason']}.", "", result["paper"], ""]
+    return "\n".join(out)
+
+
+def plot(result: dict, path: str) -> Optional[str]:
+    """Grouped bars of SePar / PIBT (percent) per map, one bar per N."""
+    s = result["settings"]
+    norm = {(r["map"], r["agents"]): r["separ_over_pibt"] for r in result["normalised"]}
+    bars = {f"N={n}": [None if norm.get((m, n)) is None else 100 * norm[(m, n)] for m in s["maps"]]
+            for n in s["agents"]}
+    return plotting.bar_plot(path, s["maps"], bars, f"SePar (trained on {result['policy']['trained_map']}) on unseen "
+                                                    f"maps, {s['steps']}-step MAPD", "% of PIBT's throughput",
+                             hline=100.0)

@@ -1,0 +1,227 @@
+"""MAPD throughput against the number of agents on ``warehouse_small`` and ``warehouse_large``
+(the paper's Fig. "mapd_results" a, b).
+
+For each map and each N, on the same ``episodes`` instances (the keys of ``seed``,
+:func:`env.rollout.reset_episodes`), one episode of ``steps`` steps of:
+
+* ``separ_greedy``: the map's trained policy (``--checkpoint``), greedy, decoding in its
+  training order, as trained (with or without the decoding shield, ``model.shield``);
+* ``separ_sampled``: the same network sampling its actions;
+* ``separ_greedy_no_shield`` (the checkpoint has the shield) or ``separ_greedy_shield`` (it has
+  not): greedy with the shield switched the other way (a decoding mask only, no parameters);
+* ``pibt``: the jittable PIBT expert;
+* ablations (``--policy NAME=SPEC``, greedy): ``rl_only``, ``bc_only``, ``follower`` (SePar-
+  Follower) and any other name given; a known ablation without a checkpoint is reported as
+  ``{"available": false, "reason": ...}``.
+
+The metric is the environment's own ``throughput``: goals reached per step, pickups and drop-offs
+both counting (as ``separ eval`` and :func:`separ_jax.evaluate.compare_with_expert` report it);
+``deliveries_per_step`` beside it. Each row's ``ratio_to_pibt`` = its throughput / PIBT's on the
+same map, N and instances. Episodes: 2,000 steps by default (``--steps 20000`` as the paper).
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Callable, Optional
+
+from .common import (AGENTS_RANGE, EPISODES_RANGE, SEED_RANGE, STEPS_RANGE, TrainedPolicy, check_counts,
+                     checkpoint_specs, evaluate_on, load_trained, mapd_env, md_table, named_specs, pibt_runner, pick,
+                     ratio, separ_runner)
+from . import plotting
+
+NAME = "throughput"
+MAPS = ("warehouse_small", "warehouse_large")
+DEFAULT_CHECKPOINTS = {"warehouse_small": "pretrained:warehouse_small", "warehouse_large": "pretrained:warehouse_large"}
+FULL = {"maps": list(MAPS), "agents": [32, 64, 128, 256, 512], "steps": 2000, "episodes": 5}
+QUICK = {"maps": ["warehouse_small"], "agents": [32], "steps": 64, "episodes": 1}
+
+ABLATIONS = {
+    "rl_only": "no checkpoint given: train one with `separ train --preset rl_only --set env.map=MAP` and pass "
+               "--policy rl_only=DIR",
+    "bc_only": "no checkpoint given: train one with `separ train --preset bc_only --set env.map=MAP` and pass "
+               "--policy bc_only=DIR",
+    "follower": "no checkpoint given: SePar-Follower (SePar's network on Follower's observation, LaCAM2 paths "
+                "in it, trained by RL without imitation) needs an observation option this repository does not "
+                "have; pass --policy follower=SPEC for one trained elsewhere",
+}
+PAPER = ("SePar paper: above 128 agents SePar keeps 50-90% of LaCAM2's throughput; SCRIMP and PRIMAL2 reach "
+         "7-15% of SePar's (no per-N numbers are published in ../shared/anchors for these maps)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The experiment's own flags (the common ones are the CLI's)."""
+    p.add_argument("--maps", nargs="+", metavar="MAP",
+                   help=f"maps (default {' '.join(FULL['maps'])}; --quick {' '.join(QUICK['maps'])})")
+    p.add_argument("--agents", type=int, nargs="+", metavar="N",
+                   help=f"agent counts (default {FULL['agents']}; --quick {QUICK['agents']})")
+    p.add_argument("--steps", type=int, metavar="T", help=f"steps per episode (default {FULL['steps']}; "
+                                                          f"--quick {QUICK['steps']}; the paper: 20000)")
+    p.add_argument("--episodes", type=int, metavar="B",
+                   help=f"instances per (map, N) (default {FULL['episodes']}; --quick {QUICK['episodes']})")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="[MAP=]SPEC",
+                   help="the trained policy: a run directory, a checkpoint or policy file, or pretrained:NAME; "
+                        "MAP=SPEC for one map (default: pretrained:MAP for the two paper maps, "
+                        "pretrained:warehouse_large for any other)")
+    p.add_argument("--policy", action="append", default=[], metavar="NAME=SPEC",
+                   help="an ablation checkpoint, evaluated greedy on every map: rl_only, bc_only, follower "
+                        "(SePar-Follower) or any other name (repeatable)")
+    p.add_argument("--no-sampled", action="store_true", help="skip the sampled policy")
+
+
+def settings(args: argparse.Namespace) -> dict:
+    """The run's settings from the flags (``--quick`` defaults where a flag is absent), checked."""
+    base = QUICK if args.quick else FULL
+    s = {"maps": list(dict.fromkeys(pick(args.maps, base["maps"]))),
+         "agents": check_counts("--agents", pick(args.agents, base["agents"]), *AGENTS_RANGE),
+         "steps": check_counts("--steps", pick(args.steps, base["steps"]), *STEPS_RANGE)[0],
+         "episodes": check_counts("--episodes", pick(args.episodes, base["episodes"]), *EPISODES_RANGE)[0],
+         "seed": check_counts("--seed", args.seed, *SEED_RANGE)[0], "sampled": not args.no_sampled}
+    defaults = {m: DEFAULT_CHECKPOINTS.get(m, "pretrained:warehouse_large") for m in s["maps"]}
+    s["checkpoints"] = checkpoint_specs(args.checkpoint, s["maps"], defaults)
+    s["ablations"] = named_specs(args.policy)
+    return s
+
+
+def execute(args: argparse.Namespace, log: Callable = lambda *_: None) -> dict:
+    """Loads the checkpoints named by the flags, then :func:`run`."""
+    s = settings(args)
+    cache: dict = {}
+    policies = {m: load_trained(spec, "--checkpoint", cache) for m, spec in s["checkpoints"].items()}
+    ablations = {name: load_trained(spec, f"--policy {name}", cache) for name, spec in s["ablations"].items()}
+    return run(policies, s["maps"], s["agents"], s["steps"], s["episodes"], s["seed"], ablations,
+               sampled=s["sampled"], log=log)
+
+
+def shield_variant(policy: TrainedPolicy) -> tuple[str, TrainedPolicy]:
+    """``(name, policy)`` of greedy with the shield the other way round from the checkpoint."""
+    if policy.config.model.shield:
+        return "separ_greedy_no_shield", policy.with_shield(False)
+    return "separ_greedy_shield", policy.with_shield(True)
+
+
+def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], steps: int, episodes: int,
+        seed: int = 0, ablations: Optional[dict[str, TrainedPolicy]] = None, sampled: bool = True,
+        log: Callable = lambda *_: None) -> dict:
+    """The experiment (see the module docstring).
+
+    Args:
+      policies: the trained policy of each map (``{map: TrainedPolicy}``).
+      maps: map specs (:func:`env.map_specs.load_map`); agents: the N; steps: T per episode;
+      episodes: B instances per (map, N), the keys ``split(PRNGKey(seed), B)``.
+      ablations: ``{name: TrainedPolicy}`` evaluated greedy on every map.
+      sampled: also run the sampled policy.
+    Returns:
+      the JSON object: ``settings``, ``policies`` (per map, :meth:`TrainedPolicy.describe`),
+      ``variants`` (per map: variant name -> what it is), ``ablations`` (name ->
+      ``{"available": true, ...}`` or ``{"available": false, "reason"}``), ``rows`` (one per
+      map x N x policy: ``map, agents, policy, throughput`` [goals/step], ``throughput_std``,
+      ``deliveries_per_step``, ``collisions`` [blocked moves per episode],
+      ``blocked_per_agent_step``, ``episodes``, ``wall_s`` [s, compile included],
+      ``ratio_to_pibt``), ``anchors`` and ``paper``.
+    """
+    import jax
+
+    ablations = ablations or {}
+    keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
+    rows, variants, grids = [], {}, {}
+    for map_name in maps:
+        policy = policies[map_name]
+        shield_name, shielded = shield_variant(policy)
+        variants[map_name] = {
+            "separ_greedy": f"greedy, as trained (shield {'on' if policy.config.model.shield else 'off'})",
+            **({"separ_sampled": "sampled actions, as trained"} if sampled else {}),
+            shield_name: f"greedy, shield {'off' if policy.config.model.shield else 'on'}",
+            "pibt": "the PIBT expert",
+            **{name: f"ablation {name}, greedy as trained" for name in ablations},
+        }
+        for n in agents:
+            log(f"  {map_name} N={n}")
+            env = mapd_env(policy, map_name, n, steps, grids)
+            runs = {"separ_greedy": separ_runner(policy, env, True)}
+            if sampled:
+                runs["separ_sampled"] = separ_runner(policy, env, False)
+            runs[shield_name] = separ_runner(shielded, env, True)
+            for name, ablation in ablations.items():
+                runs[name] = separ_runner(ablation, env, True)  # the same env: the same instances
+            runs["pibt"] = pibt_runner(env)
+            results = evaluate_on(env, runs, keys, log)
+            pibt_tp = results["pibt"]["throughput"]
+            for name, m in results.items():
+                rows.append({"map": map_name, "agents": n, "policy": name, "throughput": m["throughput"],
+                             "throughput_std": m["throughput_std"], "deliveries_per_step": m["deliveries_per_step"],
+                             "collisions": m["collisions"], "blocked_per_agent_step": m["blocked_per_agent_step"],
+                             "episodes": m["episodes"], "wall_s": m["wall_s"],
+                             "ratio_to_pibt": ratio(m["throughput"], pibt_tp)})
+    ablation_report = {name: {"available": True, **p.describe()} for name, p in ablations.items()}
+    for name, reason in ABLATIONS.items():
+        ablation_report.setdefault(name, {"available": False, "reason": reason})
+    return {
+        "experiment": NAME,
+        "settings": {"maps": maps, "agents": agents, "steps": steps, "episodes": episodes, "seed": seed,
+                     "task": "mapd", "metric": "throughput: goals reached per step (pickups and drop-offs), "
+                                               "the environment's own; ratio_to_pibt on the same instances"},
+        "policies": {m: policies[m].describe() for m in maps},
+        "variants": variants,
+        "ablations": ablation_report,
+        "rows": rows,
+        "anchors": {"available": False, "reason": "../shared/anchors has no per-N rows for warehouse_small / "
+                                                  "warehouse_large MAPD (only the paper's summary, see 'paper')"},
+        "paper": PAPER,
+    }
+
+
+def _policies_in(rows: list[dict], map_name: str) -> list[str]:
+    return list(dict.fromkeys(r["policy"] for r in rows if r["map"] == map_name))
+
+
+def markdown(result: dict) -> str:
+    """The result as Markdown: per map, throughput (goals/step) and SePar / PIBT per N."""
+    s = result["settings"]
+    out = [f"# MAPD throughput vs agents ({s['steps']} steps, {s['episodes']} instance(s) per point, seed {s['seed']})",
+           "", f"Metric: {s['metric']}.", ""]
+    for map_name in s["maps"]:
+        p = result["policies"][map_name]
+        out += [f"## {map_name}", "",
+                f"Policy: `{p['spec']}` (trained on {p['trained_map']}, {p['trained_agents']} agents, "
+                f"{p['trained_task']}; model {p['preset']}, bind {p['bind']}, shield {p['shield']}, "
+                f"order {p['order']}).",
+                ""]
+        names = _policies_in(result["rows"], map_name)
+        table = []
+        for n in s["agents"]:
+            by = {r["policy"]: r for r in result["rows"] if r["map"] == map_name and r["agents"] == n}
+            cells = [str(n)]
+            for name in names:
+                r = by.get(name)
+                cells.append("-" if r is None else f"{r['throughput']:.3f}" + (
+                    "" if name == "pibt" or r["ratio_to_pibt"] is None else f" ({100 * r['ratio_to_pibt']:.0f}%)"))
+            table.append(cells)
+        out += [md_table(["N"] + names, table), "",
+                "Cells: goals per step (percent of PIBT's on the same instances).", ""]
+    out += ["## Ablations", ""]
+    for name, a in result["ablations"].items():
+        out.append(f"- `{name}`: " + (f"`{a['spec']}`" if a["available"] else f"not available: {a['reason']}"))
+    out += ["", f"Published baselines: {result['anchors']['reason']}.", "", result["paper"], ""]
+    return "\n".join(out)
+
+
+def plot(result: dict, path: str) -> Optional[str]:
+    """Throughput vs N per map (top) and each policy / PIBT (bottom). ``None`` when written,
+    else why not (:func:`plotting.line_plot`)."""
+    s = result["settings"]
+    tops, bottoms = [], []
+    for map_name in s["maps"]:
+        names = _policies_in(result["rows"], map_name)
+        rows = [r for r in result["rows"] if r["map"] == map_name]
+        series = lambda key, skip=(): [plotting.Series(name, [r["agents"] for r in rows if r["policy"] == name],
+                                                       [r[key] for r in rows if r["policy"] == name])
+                                       for name in names if name not in skip]
+        tops.append(plotting.Panel(f"{map_name}: MAPD throughput", "agents", "goals per step", series("throughput"),
+                                   logx=True, xticks=s["agents"], ylim=(0, None)))
+        bottoms.append(plotting.Panel(f"{map_name}: fraction of PIBT", "agents", "throughput / PIBT's",
+                                      series("ratio_to_pibt", skip=("pibt",)), logx=True, xticks=s["agents"],
+                                      hline=1.0, ylim=(0, None)))
+    return plotting.line_plot(path, tops + bottoms, f"MAPD throughput, {s['steps']}-step episodes "
+                                                    f"(no published per-N baselines for these maps)",
+                              ncols=len(tops))
