@@ -389,7 +389,7 @@ def _read_policy(path: str):
     """``(config, tree, meta)`` of a checkpoint file, run directory, policy file or
     ``pretrained:NAME``: ``tree`` = ``{"params", "value_stats"}``, shape-checked against the
     recorded config's model."""
-    from separ_jax import pretrained
+    from separ_jax.pretrained import registry as pretrained
     from separ_jax.train import Trainer
 
     if pretrained.is_pretrained(path):
@@ -442,7 +442,7 @@ def _check_init_from(config: TrainConfig) -> None:
     :func:`_init_from` loads them."""
     if not config.init_from:
         return
-    from separ_jax import pretrained
+    from separ_jax.pretrained import registry as pretrained
 
     try:
         path = pretrained.path(config.init_from) if pretrained.is_pretrained(config.init_from) else config.init_from

@@ -27,7 +27,7 @@ import sys
 import time
 
 from env.errors import InputError
-from separ_jax.pretrained import DIRECTORY
+from separ_jax.pretrained.registry import DIRECTORY
 
 
 def parse_eval(text: str) -> dict:
