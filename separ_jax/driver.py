@@ -385,16 +385,23 @@ def _policy_tree(runner):
     return {"params": runner.params, "value_stats": runner.value_stats}
 
 
+def _policy_file(spec: str) -> str:
+    """The file behind a policy spec: a run directory's checkpoint, ``pretrained:NAME``'s policy
+    file, or ``spec`` itself (a checkpoint or policy file)."""
+    from separ_jax.pretrained import registry as pretrained
+
+    if pretrained.is_pretrained(spec):
+        return pretrained.path(spec)
+    return os.path.join(spec, checkpoint.FILENAME) if os.path.isdir(spec) else spec
+
+
 def _read_policy(path: str):
     """``(config, tree, meta)`` of a checkpoint file, run directory, policy file or
     ``pretrained:NAME``: ``tree`` = ``{"params", "value_stats"}``, shape-checked against the
     recorded config's model."""
-    from separ_jax.pretrained import registry as pretrained
     from separ_jax.train import Trainer
 
-    if pretrained.is_pretrained(path):
-        path = pretrained.path(path)
-    ckpt = os.path.join(path, checkpoint.FILENAME) if os.path.isdir(path) else path
+    ckpt = _policy_file(path)
     meta = checkpoint.read_meta(ckpt)
     config = dataclasses.replace(_checkpoint_config(meta, ckpt), devices=1)
     trainer = Trainer(config)
@@ -442,11 +449,8 @@ def _check_init_from(config: TrainConfig) -> None:
     :func:`_init_from` loads them."""
     if not config.init_from:
         return
-    from separ_jax.pretrained import registry as pretrained
-
     try:
-        path = pretrained.path(config.init_from) if pretrained.is_pretrained(config.init_from) else config.init_from
-        ckpt = os.path.join(path, checkpoint.FILENAME) if os.path.isdir(path) else path
+        ckpt = _policy_file(config.init_from)
         source = _checkpoint_config(checkpoint.read_meta(ckpt), ckpt)
     except InputError as e:
         raise InputError(f"init_from: {e}") from None

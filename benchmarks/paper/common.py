@@ -60,6 +60,31 @@ def check_counts(flag: str, values, lo: int, hi: int) -> list[int]:
     return [check_count(flag, v, lo, hi) for v in values]
 
 
+def add_episode_arguments(p, full: dict, quick: dict, steps_note: str = "") -> None:
+    """``--maps --agents --steps --episodes`` of an experiment over maps x agent counts, their
+    help naming the full and the ``--quick`` defaults (``full`` / ``quick``: the experiment's
+    ``FULL`` / ``QUICK``)."""
+    p.add_argument("--maps", nargs="+", metavar="MAP",
+                   help=f"maps (default {' '.join(full['maps'])}; --quick {' '.join(quick['maps'])})")
+    p.add_argument("--agents", type=int, nargs="+", metavar="N",
+                   help=f"agent counts (default {full['agents']}; --quick {quick['agents']})")
+    p.add_argument("--steps", type=int, metavar="T",
+                   help=f"steps per episode (default {full['steps']}; --quick {quick['steps']}{steps_note})")
+    p.add_argument("--episodes", type=int, metavar="B",
+                   help=f"instances per (map, N) (default {full['episodes']}; --quick {quick['episodes']})")
+
+
+def episode_settings(args, full: dict, quick: dict) -> dict:
+    """``maps, agents, steps, episodes, seed`` from the flags of :func:`add_episode_arguments`
+    (the ``--quick`` or full default where a flag is absent), checked (one InputError line)."""
+    base = quick if args.quick else full
+    return {"maps": list(dict.fromkeys(pick(args.maps, base["maps"]))),
+            "agents": check_counts("--agents", pick(args.agents, base["agents"]), *AGENTS_RANGE),
+            "steps": check_counts("--steps", pick(args.steps, base["steps"]), *STEPS_RANGE)[0],
+            "episodes": check_counts("--episodes", pick(args.episodes, base["episodes"]), *EPISODES_RANGE)[0],
+            "seed": check_counts("--seed", args.seed, *SEED_RANGE)[0]}
+
+
 # ----------------------------------------------------------------------------- policies
 @dataclasses.dataclass(frozen=True, eq=False)
 class TrainedPolicy:

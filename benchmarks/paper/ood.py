@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 from typing import Callable, Optional
 
-from .common import (AGENTS_RANGE, EPISODES_RANGE, SEED_RANGE, STEPS_RANGE, TrainedPolicy, check_counts, evaluate_on,
-                     load_trained, mapd_env, md_table, pibt_runner, pick, ratio, separ_runner)
+from .common import (TrainedPolicy, add_episode_arguments, episode_settings, evaluate_on, load_trained, mapd_env,
+                     md_table, pibt_runner, ratio, separ_runner)
 from . import plotting
 
 NAME = "ood"
@@ -27,27 +27,14 @@ PAPER = ("SePar paper: trained on warehouse_small / warehouse_large, normalised 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The experiment's own flags."""
-    p.add_argument("--maps", nargs="+", metavar="MAP",
-                   help=f"maps (default {' '.join(FULL['maps'])}; --quick {' '.join(QUICK['maps'])})")
-    p.add_argument("--agents", type=int, nargs="+", metavar="N",
-                   help=f"agent counts (default {FULL['agents']}; --quick {QUICK['agents']})")
-    p.add_argument("--steps", type=int, metavar="T",
-                   help=f"steps per episode (default {FULL['steps']}; --quick {QUICK['steps']})")
-    p.add_argument("--episodes", type=int, metavar="B",
-                   help=f"instances per (map, N) (default {FULL['episodes']}; --quick {QUICK['episodes']})")
+    add_episode_arguments(p, FULL, QUICK)
     p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, metavar="SPEC",
                    help=f"the trained policy (default {DEFAULT_CHECKPOINT})")
 
 
 def settings(args: argparse.Namespace) -> dict:
     """The run's settings from the flags (``--quick`` defaults where a flag is absent), checked."""
-    base = QUICK if args.quick else FULL
-    return {"maps": list(dict.fromkeys(pick(args.maps, base["maps"]))),
-            "agents": check_counts("--agents", pick(args.agents, base["agents"]), *AGENTS_RANGE),
-            "steps": check_counts("--steps", pick(args.steps, base["steps"]), *STEPS_RANGE)[0],
-            "episodes": check_counts("--episodes", pick(args.episodes, base["episodes"]), *EPISODES_RANGE)[0],
-            "seed": check_counts("--seed", args.seed, *SEED_RANGE)[0], "checkpoint": args.checkpoint}
-
+    return {**episode_settings(args, FULL, QUICK), "checkpoint": args.checkpoint}
 
 def execute(args: argparse.Namespace, log: Callable = lambda *_: None) -> dict:
     """Loads the checkpoint, then :func:`run`."""

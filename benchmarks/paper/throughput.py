@@ -25,9 +25,8 @@ from __future__ import annotations
 import argparse
 from typing import Callable, Optional
 
-from .common import (AGENTS_RANGE, EPISODES_RANGE, SEED_RANGE, STEPS_RANGE, TrainedPolicy, check_counts,
-                     checkpoint_specs, evaluate_on, load_trained, mapd_env, md_table, named_specs, pibt_runner, pick,
-                     ratio, separ_runner)
+from .common import (TrainedPolicy, add_episode_arguments, checkpoint_specs, episode_settings, evaluate_on,
+                     load_trained, mapd_env, md_table, named_specs, pibt_runner, ratio, separ_runner)
 from . import plotting
 
 NAME = "throughput"
@@ -51,14 +50,7 @@ PAPER = ("SePar paper: above 128 agents SePar keeps 50-90% of LaCAM2's throughpu
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The experiment's own flags (the common ones are the CLI's)."""
-    p.add_argument("--maps", nargs="+", metavar="MAP",
-                   help=f"maps (default {' '.join(FULL['maps'])}; --quick {' '.join(QUICK['maps'])})")
-    p.add_argument("--agents", type=int, nargs="+", metavar="N",
-                   help=f"agent counts (default {FULL['agents']}; --quick {QUICK['agents']})")
-    p.add_argument("--steps", type=int, metavar="T", help=f"steps per episode (default {FULL['steps']}; "
-                                                          f"--quick {QUICK['steps']}; the paper: 20000)")
-    p.add_argument("--episodes", type=int, metavar="B",
-                   help=f"instances per (map, N) (default {FULL['episodes']}; --quick {QUICK['episodes']})")
+    add_episode_arguments(p, FULL, QUICK, steps_note="; the paper: 20000")
     p.add_argument("--checkpoint", action="append", default=[], metavar="[MAP=]SPEC",
                    help="the trained policy: a run directory, a checkpoint or policy file, or pretrained:NAME; "
                         "MAP=SPEC for one map (default: pretrained:MAP for the two paper maps, "
@@ -71,12 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def settings(args: argparse.Namespace) -> dict:
     """The run's settings from the flags (``--quick`` defaults where a flag is absent), checked."""
-    base = QUICK if args.quick else FULL
-    s = {"maps": list(dict.fromkeys(pick(args.maps, base["maps"]))),
-         "agents": check_counts("--agents", pick(args.agents, base["agents"]), *AGENTS_RANGE),
-         "steps": check_counts("--steps", pick(args.steps, base["steps"]), *STEPS_RANGE)[0],
-         "episodes": check_counts("--episodes", pick(args.episodes, base["episodes"]), *EPISODES_RANGE)[0],
-         "seed": check_counts("--seed", args.seed, *SEED_RANGE)[0], "sampled": not args.no_sampled}
+    s = {**episode_settings(args, FULL, QUICK), "sampled": not args.no_sampled}
     defaults = {m: DEFAULT_CHECKPOINTS.get(m, "pretrained:warehouse_large") for m in s["maps"]}
     s["checkpoints"] = checkpoint_specs(args.checkpoint, s["maps"], defaults)
     s["ablations"] = named_specs(args.policy)
