@@ -30,6 +30,7 @@ from the LSTM output — and ``decode`` — cached decoding with bound tokens an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -60,19 +61,32 @@ def _fit_exponent(ns: list[int], ms: list[float]) -> float | None:
 
 
 def measure(agents: int, batch: int, preset: str, map_name: str, order: str, repeats: int,
-            pieces: bool = False) -> dict:
+            pieces: bool = False, decoding: str = "scan", checkpoint: str | None = None) -> dict:
     """One row: ms per environment-step of SePar, PIBT and the observation at N = ``agents``
-    (with ``pieces``, also the parts of SePar's decision timed on their own), for a fresh
-    initialisation of the ``preset`` network (the training defaults' bind and shield, m = 11)."""
+    (with ``pieces``, also the parts of SePar's decision timed on their own), SePar decoding by
+    ``decoding`` (``scan`` | ``jacobi``), for the policy in ``checkpoint`` (any spec
+    :func:`separ_jax.driver.load_policy` reads) or a fresh initialisation of the ``preset``
+    network (the training defaults' bind and shield, m = 11)."""
     import jax
 
     from separ_jax.config import ModelSettings
     from separ_jax.model.api import SeparModel
 
-    fov = 11
-    model = SeparModel(ModelSettings(preset=preset).model_config(fov))
-    params = model.init(jax.random.PRNGKey(0), agents)
-    return measure_model(model, params, agents, batch, map_name, order, repeats, pieces, fov=fov, preset=preset)
+    if checkpoint:
+        from separ_jax.driver import load_policy
+
+        config, params = load_policy(checkpoint)
+        settings = dataclasses.replace(config.model, decoding=decoding)
+        fov, preset = config.env.fov, settings.preset
+        model = SeparModel(settings.model_config(fov))
+    else:
+        fov = 11
+        model = SeparModel(ModelSettings(preset=preset, decoding=decoding).model_config(fov))
+        params = model.init(jax.random.PRNGKey(0), agents)
+    row = measure_model(model, params, agents, batch, map_name, order, repeats, pieces, fov=fov,
+                        preset=preset)
+    row["checkpoint"] = checkpoint or None
+    return row
 
 
 def measure_model(model, params, agents: int, batch: int, map_name: str, order: str, repeats: int,
@@ -111,6 +125,7 @@ def measure_model(model, params, agents: int, batch: int, map_name: str, order: 
     pibt_ms = _median_ms(pibt_act, (env.params, start.env, pibt_state), repeats) / batch
     observe_ms = _median_ms(observe, (env.params, start.env), repeats) / batch
     row = {"agents": agents, "batch": batch, "preset": preset, "map": map_name, "order": order,
+           "decoding": model.config.decoding,
            "separ_ms_per_env_step": separ_ms, "pibt_ms_per_env_step": pibt_ms,
            "observe_ms_per_env_step": observe_ms, "separ_over_pibt": separ_ms / pibt_ms}
     if pieces:
@@ -119,18 +134,24 @@ def measure_model(model, params, agents: int, batch: int, map_name: str, order: 
         cnn = jax.jit(lambda p, o: model.network.apply(p, o, method=SeparNetwork.embed))
         feats = jax.jit(lambda p, o, c, r: model.features(p, o, c, r).z)
         encoder = jax.jit(lambda p, z, m: model.network.apply(p, z, m, method=SeparNetwork.encode)[0])
-        _, commit = plan(env.params, start.env, st.expert)
+        labels, commit = plan(env.params, start.env, st.expert)
         z = feats(params, obs, st.carry, st.reset)
         mask = jnp.ones(commit.shape, bool)
         rep = encoder(params, z, mask)
         geometry = geometry_of(env.params, start.env) if model.config.uses_geometry else None
-        decode = jax.jit(lambda p, r, m, o, g: model.decode(p, r, m, o, None, True, g).actions)
+        # PIBT's plan is the Jacobi guess, as in SeparPolicy (ignored by the scan).
+        decode = jax.jit(lambda p, r, m, o, g, l: model.decode(p, r, m, o, None, True, g, l).actions)
         row["pieces_ms_per_env_step"] = {
             "commit_plan": _median_ms(plan, (env.params, start.env, st.expert), repeats) / batch,
             "cnn": _median_ms(cnn, (params, obs), repeats) / batch,
             "features": _median_ms(feats, (params, obs, st.carry, st.reset), repeats) / batch,
             "encoder": _median_ms(encoder, (params, z, mask), repeats) / batch,
-            "decode": _median_ms(decode, (params, rep, mask, commit, geometry), repeats) / batch}
+            "decode": _median_ms(decode, (params, rep, mask, commit, geometry, labels), repeats) / batch}
+        if model.config.decoding == "jacobi":
+            from separ_jax.model.decoding import decode_jacobi
+
+            passes = jax.jit(lambda p, r, m, o, g, l: decode_jacobi(model.network, p, r, m, o, None, True, g, l)[1])
+            row["jacobi_passes"] = int(passes(params, rep, mask, commit, geometry, labels))
     return row
 
 
@@ -141,6 +162,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--map", default="warehouse_small")
     ap.add_argument("--order", default="commit", help="SePar's decoding order (default: commit)")
+    ap.add_argument("--decoding", nargs="+", default=["scan"], choices=["scan", "jacobi"],
+                    help="SePar's decoding (model.decoding), one row per value: scan (one cached "
+                         "step per agent, the baseline) and/or jacobi (teacher-forced passes to "
+                         "the fixed point; the same actions)")
+    ap.add_argument("--checkpoint", default="",
+                    help="a trained policy (run dir, checkpoint, policy file or pretrained:NAME); "
+                         "default: a fresh initialisation of --preset")
     ap.add_argument("--repeats", type=int, default=11)
     ap.add_argument("--pieces", action="store_true",
                     help="also time the parts of SePar's decision on their own")
@@ -157,40 +185,51 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     try:
         for n in a.agents:
-            r = measure(n, a.batch, a.preset, a.map, a.order, a.repeats, a.pieces)
-            rows.append(r)
-            log(f"  N={n:4d}  SePar {r['separ_ms_per_env_step']:8.2f} ms  PIBT {r['pibt_ms_per_env_step']:7.3f} ms  "
-                f"observe {r['observe_ms_per_env_step']:7.3f} ms  SePar/PIBT x{r['separ_over_pibt']:.0f}")
+            for decoding in a.decoding:
+                r = measure(n, a.batch, a.preset, a.map, a.order, a.repeats, a.pieces, decoding,
+                            a.checkpoint or None)
+                rows.append(r)
+                log(f"  N={n:4d} {decoding:6s} SePar {r['separ_ms_per_env_step']:8.2f} ms  PIBT "
+                    f"{r['pibt_ms_per_env_step']:7.3f} ms  observe {r['observe_ms_per_env_step']:7.3f} ms  "
+                    f"SePar/PIBT x{r['separ_over_pibt']:.0f}"
+                    + (f"  passes {r['jacobi_passes']}" if "jacobi_passes" in r else ""))
             if a.pieces:
                 log("          pieces (ms): " + "  ".join(
                     f"{k} {v:.2f}" for k, v in r["pieces_ms_per_env_step"].items()))
     except (InputError, ValueError) as e:
         print(f"inference: error: {e}", file=sys.stderr)
         return 2
-    ns = [r["agents"] for r in rows]
-    fits = {"k_separ": _fit_exponent(ns, [r["separ_ms_per_env_step"] for r in rows]),
-            "k_pibt": _fit_exponent(ns, [r["pibt_ms_per_env_step"] for r in rows])}
-    at128 = [r for r in rows if r["agents"] == 128]
-    goals = {"separ_le_3ms_at_128": at128[0]["separ_ms_per_env_step"] <= 3.0} if at128 else {}
+    fits, goals = {}, {}
+    for decoding in a.decoding:
+        mine = [r for r in rows if r["decoding"] == decoding]
+        ns = [r["agents"] for r in mine]
+        fits[decoding] = {"k_separ": _fit_exponent(ns, [r["separ_ms_per_env_step"] for r in mine]),
+                          "k_pibt": _fit_exponent(ns, [r["pibt_ms_per_env_step"] for r in mine])}
+        at128 = [r for r in mine if r["agents"] == 128]
+        if at128:
+            goals[f"separ_le_3ms_at_128_{decoding}"] = at128[0]["separ_ms_per_env_step"] <= 3.0
+    if len(a.decoding) == 1:  # the original flat keys
+        fits = fits[a.decoding[0]]
+        goals = {"separ_le_3ms_at_128": v for v in goals.values()}
     report = {"machine": m, "rows": rows, "fits": fits, "goals": goals}
     if a.json:
         print(json.dumps(report))
         return 0
     print()
-    print("| N | SePar ms / env-step | PIBT ms / env-step | observation ms | SePar / PIBT |")
-    print("|---|---|---|---|---|")
+    print("| N | decoding | SePar ms / env-step | PIBT ms / env-step | observation ms | SePar / PIBT |")
+    print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['agents']} | {r['separ_ms_per_env_step']:.2f} | {r['pibt_ms_per_env_step']:.3f} | "
-              f"{r['observe_ms_per_env_step']:.3f} | {r['separ_over_pibt']:.0f}x |")
+        print(f"| {r['agents']} | {r['decoding']} | {r['separ_ms_per_env_step']:.2f} | "
+              f"{r['pibt_ms_per_env_step']:.3f} | {r['observe_ms_per_env_step']:.3f} | "
+              f"{r['separ_over_pibt']:.0f}x |")
     if a.pieces:
         names = list(rows[0]["pieces_ms_per_env_step"]) if rows else []
-        print("\n| N | " + " | ".join(f"{k} ms" for k in names) + " |")
-        print("|---|" + "---|" * len(names))
+        print("\n| N | decoding | " + " | ".join(f"{k} ms" for k in names) + " |")
+        print("|---|---|" + "---|" * len(names))
         for r in rows:
-            print(f"| {r['agents']} | " + " | ".join(
+            print(f"| {r['agents']} | {r['decoding']} | " + " | ".join(
                 f"{r['pieces_ms_per_env_step'][k]:.2f}" for k in names) + " |")
-    k = {name: ("n/a" if v is None else f"{v:.2f}") for name, v in fits.items()}
-    print(f"\nfit time ∝ N^k over N = {ns}: SePar k = {k['k_separ']}, PIBT k = {k['k_pibt']}")
+    print("\nfit time ∝ N^k:", json.dumps(fits))
     print("goals:", json.dumps(goals))
     return 0
 

@@ -7,7 +7,8 @@ the training program of the demo config (``separ train``'s default: MAPD on ware
 with ``env.num_agents = N`` and times:
 
 * whole iterations: the jitted chunk the CLI runs, one iteration per call (rollout with
-  observations, PIBT labels and cached autoregressive decoding, GAE, the PPO + BC updates);
+  observations, PIBT labels and autoregressive decoding (``model.decoding``: Jacobi passes by
+  default, ``--set model.decoding=scan`` for the cached scan), GAE, the PPO + BC updates);
 * the two halves on their own (``Trainer.collect``: the rollout; ``Trainer.learn``: GAE and
   the updates), each jitted by itself on the same state;
 * inside the update, where one minibatch gradient step spends its time (:func:`update_parts`):

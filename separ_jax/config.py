@@ -33,6 +33,7 @@ from typing import Any
 from env import mazegen
 from env.errors import InputError
 from env.types import COLLISION_RULES, GOAL_REWARDS, REWARD_MODES, TASKS, EnvConfig
+from separ_jax.model.config import DECODINGS
 from separ_jax.model.config import PRESETS as MODEL_PRESETS
 
 
@@ -88,18 +89,27 @@ class ModelSettings:
         activations (``jax.checkpoint``): the same numbers, about 25% more update time, and the
         update's CNN memory drops to the observations alone (``separ model-info``'s
         ``train_memory_gb``). For large N.
+      decoding: how acting decodes (:attr:`separ_jax.model.config.ModelConfig.decoding`):
+        ``jacobi`` (the default: fixed-point iteration of whole teacher-forced passes, started
+        from PIBT's plan when the step has one; 2-4 passes at 128 agents) or ``scan`` (one
+        cached decoder step per agent). The same actions either way, only the cost differs:
+        the demo's whole training iteration at 64 agents is ~1.5x faster with ``jacobi`` on CPU
+        (benchmarks/RESULTS.md "Speed and memory, part 4"). A run written before this key
+        existed resumes with today's default: its actions do not depend on it.
     """
 
     preset: str = "tiny"
     bind: bool = True
     shield: bool = True
     remat: bool = False
+    decoding: str = "jacobi"
 
     def model_config(self, fov: int):
         """The :class:`separ_jax.model.config.ModelConfig` these settings build (``fov``: m)."""
         from separ_jax.model.config import make_config
 
-        return make_config(self.preset, fov=fov, bind=self.bind, shield=self.shield, remat=self.remat)
+        return make_config(self.preset, fov=fov, bind=self.bind, shield=self.shield, remat=self.remat,
+                           decoding=self.decoding)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,6 +234,7 @@ CHOICES = {
     "loss.advantage": ADVANTAGES,
     "loss.expert": EXPERTS,
     "model.preset": tuple(MODEL_PRESETS),
+    "model.decoding": DECODINGS,
 }
 # Range checks of the training keys; ``env.*`` values are checked by EnvConfig.__post_init__.
 POSITIVE = {"iterations", "chunk", "num_envs", "rollout_steps", "checkpoint_every",

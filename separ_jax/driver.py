@@ -444,8 +444,9 @@ def save_policy(path: str, source: str, extra_meta: dict | None = None) -> dict:
 
 def _check_init_from(config: TrainConfig) -> None:
     """Reads only metadata: ``config.init_from`` (if set) is a policy whose model equals
-    ``config``'s (``model.*``, ``env.fov``, ``ppo.value_norm``), else one InputError line: its
-    arrays would not fit or would mean something else. The arrays' shapes are checked when
+    ``config``'s (``model.*`` except the computation knobs ``decoding`` and ``remat``,
+    ``env.fov``, ``ppo.value_norm``), else one InputError line: its arrays would not fit or
+    would mean something else. The arrays' shapes are checked when
     :func:`_init_from` loads them."""
     if not config.init_from:
         return
@@ -455,7 +456,9 @@ def _check_init_from(config: TrainConfig) -> None:
     except InputError as e:
         raise InputError(f"init_from: {e}") from None
     mine, theirs = flatten(config), flatten(source)
-    keys = [k for k in mine if k.startswith(_MODEL_KEYS_PREFIX)] + ["env.fov", "ppo.value_norm"]
+    # model.decoding and model.remat change how the network is computed, never its parameters.
+    keys = [k for k in mine if k.startswith(_MODEL_KEYS_PREFIX)
+            and k not in ("model.decoding", "model.remat")] + ["env.fov", "ppo.value_norm"]
     differ = [f"{k} = {theirs.get(k)!r} there, {mine[k]!r} here" for k in keys if theirs.get(k) != mine[k]]
     if differ:
         raise InputError(f"init_from {config.init_from}: another network ({'; '.join(differ)})")

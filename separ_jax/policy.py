@@ -136,8 +136,10 @@ class SeparPolicy:
             log_probs = values = jnp.zeros((b, n), jnp.float32)
         else:
             greedy = self.mode == "greedy"
+            # PIBT's plan (when this step made one) is Jacobi decoding's starting guess: a policy
+            # trained to imitate it settles in a few passes; the actions do not depend on it.
             out = self.model.act(params, obs, state.carry, state.reset, None, order, None if greedy else k_act,
-                                 greedy=greedy, geometry=geometry)
+                                 greedy=greedy, geometry=geometry, guess=labels)
             actions, log_probs, values, carry = out.actions, out.log_probs, out.values, out.carry
         extras = {"order": order, "log_probs": log_probs, "values": values, "reset": state.reset}
         if self.labels:

@@ -155,6 +155,24 @@ def test_both_convolutions_equal_xla_convolution_and_its_autodiff(impl, padding,
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("block_width", [1, 3, 4, 6, 20])
+def test_column_blocked_band_equals_the_whole_band(block_width):
+    """``banded_conv2d(block_width=b)`` (blocks of b output columns sharing one smaller band, the
+    last one padded) gives the whole-row band's outputs and input/kernel gradients."""
+    from separ_jax.model.layers import banded_conv2d
+
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 11, 11, 5))
+    w = jax.random.normal(jax.random.PRNGKey(2), (3, 3, 5, 4)) * 0.3
+    for padding in ("SAME", "VALID"):
+        loss = lambda b: (lambda x, w: jnp.sum(jnp.sin(banded_conv2d(x, w, padding, b))))
+        np.testing.assert_allclose(banded_conv2d(x, w, padding, block_width),
+                                   banded_conv2d(x, w, padding), rtol=1e-5, atol=1e-5)
+        got = jax.grad(loss(block_width), argnums=(0, 1))(x, w)
+        want = jax.grad(loss(None), argnums=(0, 1))(x, w)
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
 def test_remat_changes_no_value_and_no_gradient():
     """``remat`` only trades memory for a recomputation: the sequence features and their
     parameter gradients are the same numbers."""

@@ -32,7 +32,12 @@ import jax.numpy as jnp
 from jax import lax
 
 from separ_jax.model.config import ModelConfig
-from separ_jax.model.decoding import decode_cached, decode_full_recompute, decode_teacher_forced
+from separ_jax.model.decoding import (
+    decode_cached,
+    decode_full_recompute,
+    decode_jacobi,
+    decode_teacher_forced,
+)
 from separ_jax.model.geometry import Geometry
 from separ_jax.model.network import SeparNetwork
 from separ_jax.model.order import index_order
@@ -135,8 +140,9 @@ class SeparModel:
     def act(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
             agent_mask: jax.Array | None = None, order: jax.Array | None = None,
             key: jax.Array | None = None, greedy: bool = False,
-            geometry: Geometry | None = None) -> ActOutput:
-        """Choose a joint action: encode, then cached autoregressive decoding in ``order``.
+            geometry: Geometry | None = None, guess: jax.Array | None = None) -> ActOutput:
+        """Choose a joint action: encode, then autoregressive decoding in ``order`` (the
+        config's ``decoding``: cached scan or Jacobi passes, the same actions).
 
         Args:
           obs: ``[B, N, 13, m, m]``. carry: :class:`LSTMCarry` ``[B, N, L]``.
@@ -145,6 +151,8 @@ class SeparModel:
           key: PRNG key (required unless ``greedy``). greedy: static Python bool.
           geometry: :class:`~separ_jax.model.geometry.Geometry` (``positions [B, N, 2]``, the
             map), required when the config has ``bind`` or ``shield``.
+          guess: ``[B, N]`` actions to start Jacobi decoding from (e.g. the expert's plan);
+            changes only its cost, never the result; ignored by the scan.
         Returns:
           :class:`ActOutput` (agent layout).
         """
@@ -153,8 +161,7 @@ class SeparModel:
         agent_mask = self._mask(agent_mask, obs)
         order = self._order(order, obs)
         enc = self.encode(params, obs, carry, reset, agent_mask)
-        dec = decode_cached(self.network, params, enc.obs_rep, agent_mask, order, key, greedy,
-                            geometry)
+        dec = self.decode(params, enc.obs_rep, agent_mask, order, key, greedy, geometry, guess)
         return ActOutput(actions=dec.actions, log_probs=dec.log_probs, entropy=dec.entropy,
                          values=enc.values, carry=enc.carry)
 
@@ -228,9 +235,13 @@ class SeparModel:
 
     # ------------------------------------------------------------------- decoder only
     def decode(self, params, obs_rep: jax.Array, agent_mask: jax.Array, order: jax.Array,
-               key: jax.Array | None, greedy: bool = False, geometry: Geometry | None = None
-               ) -> DecodeOutput:
-        """Cached autoregressive decoding from ô ``[B, N, d]`` (see :func:`decode_cached`)."""
+               key: jax.Array | None, greedy: bool = False, geometry: Geometry | None = None,
+               guess: jax.Array | None = None) -> DecodeOutput:
+        """Autoregressive decoding from ô ``[B, N, d]``: :func:`decode_cached` or, with
+        ``config.decoding == "jacobi"``, :func:`decode_jacobi` started from ``guess``."""
+        if self.config.decoding == "jacobi":
+            return decode_jacobi(self.network, params, obs_rep, agent_mask, order, key, greedy,
+                                 geometry, guess)[0]
         return decode_cached(self.network, params, obs_rep, agent_mask, order, key, greedy,
                              geometry)
 

@@ -52,6 +52,13 @@ class ModelConfig:
       n_decoder_blocks: (causal self-attention + cross-attention) blocks in the MAT decoder.
       policy_head_gain: orthogonal-init gain of the last policy layer (small: near-uniform start).
       decode_unroll: ``lax.scan`` unroll factor of the autoregressive decoder (speed knob only).
+      decoding: how acting finds the autoregressive joint action (speed knob only: the same
+        actions either way): ``scan`` — one cached decoder step per agent
+        (:func:`~separ_jax.model.decoding.decode_cached`); ``jacobi`` — fixed-point iteration of
+        whole teacher-forced passes (:func:`~separ_jax.model.decoding.decode_jacobi`), a few
+        parallel passes instead of N dependent steps.
+      jacobi_max_passes: the most teacher-forced passes Jacobi decoding runs before it hands an
+        unsettled joint action to the cached scan (same answer; bounds the worst case).
       bind: bound predecessor tokens (SPEC §5, :mod:`separ_jax.model.geometry`): a decided
         agent's token also carries a projection of its ô, and the deciding agent sees its
         predecessors' claimed cells and actions in a window around it. Needs the agents' grid
@@ -77,6 +84,8 @@ class ModelConfig:
     n_decoder_blocks: int = 1
     policy_head_gain: float = 0.01
     decode_unroll: int = 1
+    decoding: str = "scan"
+    jacobi_max_passes: int = 8
     bind: bool = False
     bind_window: int = 2
     shield: bool = False
@@ -105,6 +114,10 @@ class ModelConfig:
         return make_config(self, **changes)
 
 
+DECODINGS = ("scan", "jacobi")
+"""Values of :attr:`ModelConfig.decoding`."""
+
+
 def validate_config(cfg: ModelConfig) -> None:
     """Raise :class:`InputError` (one line naming the field) if ``cfg`` cannot build a network."""
     if not isinstance(cfg.fov, int) or cfg.fov % 2 == 0:
@@ -114,10 +127,12 @@ def validate_config(cfg: ModelConfig) -> None:
             f"model fov={cfg.fov}: too small, the two 2x2 max-pools need fov >= 5"
         )
     for name in ("obs_channels", "num_actions", "feature_dim", "lstm_dim", "d_model",
-                 "n_heads", "n_encoder_blocks", "n_decoder_blocks", "decode_unroll"):
+                 "n_heads", "n_encoder_blocks", "n_decoder_blocks", "decode_unroll", "jacobi_max_passes"):
         value = getattr(cfg, name)
         if not isinstance(value, int) or value < 1:
             raise InputError(f"model {name}={value!r}: must be a positive integer")
+    if cfg.decoding not in DECODINGS:
+        raise InputError(f"model decoding={cfg.decoding!r}: must be one of {', '.join(DECODINGS)}")
     for name in ("bind", "shield", "remat"):
         if not isinstance(getattr(cfg, name), bool):
             raise InputError(f"model {name}={getattr(cfg, name)!r}: must be true or false")

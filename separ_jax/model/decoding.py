@@ -26,6 +26,10 @@ projections and MLPs of the whole joint action, never a re-run of the decoder.
 :func:`decode_full_recompute` is the public-MAT/Mava way — re-run the whole parallel decoder over
 all N positions for every agent, O(N²·d² + N³·d) per joint action — kept as the baseline that
 ``benchmarks/decode_scaling.py`` measures and the tests prove equal.
+:func:`decode_jacobi` finds the same joint action by iterating whole teacher-forced passes to
+their fixed point (``ModelConfig.decoding = "jacobi"``): O(N^2 d) per pass, a handful of passes
+when started from PIBT's plan, and no chain of N dependent steps — on CPU the whole training
+iteration runs ~1.5x faster for it (benchmarks/RESULTS.md, "Speed and memory, part 4").
 """
 
 from __future__ import annotations
@@ -177,6 +181,79 @@ def decode_cached(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
     carry0 = (init_cache(cfg, b, n), jnp.zeros((b,), jnp.int32), prev_rep0, claims0)
     _, ys = lax.scan(body, carry0, xs, unroll=cfg.decode_unroll)
     return _finish(*map(pos_major, ys), real_pos, order)
+
+
+def decode_jacobi(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask: jax.Array,
+                  order: jax.Array, key: jax.Array | None, greedy: bool,
+                  geometry: Geometry | None = None, guess: jax.Array | None = None
+                  ) -> tuple[DecodeOutput, jax.Array, jax.Array]:
+    """The autoregressive joint action of :func:`decode_cached`, found by fixed-point iteration
+    of teacher-forced passes (Jacobi decoding) instead of one scan step per position.
+
+    Every position's choice is a function of its predecessors' choices only:
+    ``a_k = argmax(logits_k(a_<k) + noise_k)``, where ``logits_k(a_<k)`` is row k of the
+    teacher-forced pass (:func:`decode_teacher_forced`) and the Gumbel noise is drawn as in
+    :func:`decode_cached`. This triangular system has exactly one solution — the sequential
+    decoding — so iterating ``a <- choose(teacher_logits(a))`` from any guess reaches it (after
+    pass t the first t positions are final), and a pass that changes nothing proves the fixed
+    point. Each pass is one parallel decoder run over all positions with no sequential
+    dependency, so when predecessors rarely change a decision — a ``guess`` close to the answer
+    such as PIBT's plan — a few passes replace N dependent scan steps (2-4 at 128 agents for a
+    trained policy, benchmarks/RESULTS.md "Speed and memory, part 4").
+
+    The passes are capped at ``config.jacobi_max_passes``: a joint action still unsettled then
+    is decoded by :func:`decode_cached` instead (the same answer), so the cost is never more
+    than that many passes plus one scan — O(N) attention work per agent, as the cached scan.
+    The result equals :func:`decode_cached`'s to float rounding of the logits (an argmax could
+    only differ on an exact tie; tests check equal actions).
+
+    Args:
+      network, params, obs_rep, agent_mask, order, key, greedy, geometry: as for
+        :func:`decode_cached`.
+      guess: ``[B, N]`` int actions (agent layout) to start from (None: NOOP for every agent);
+        only the number of passes depends on it, never the result.
+    Returns:
+      ``(DecodeOutput, passes, settled)``: the :class:`DecodeOutput` of :func:`decode_cached`
+      (agent layout; with the shield the masked logits), the scalar int32 number of
+      teacher-forced passes run (1 when the guess is the answer: it only confirms) and a scalar
+      bool, False when the cap was reached and the cached scan decided.
+    """
+    cfg = network.config
+    b, n, _ = obs_rep.shape
+    rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
+    lay = _layout(cfg, geometry, order, real_pos)
+    noise = (jnp.zeros((b, n, cfg.num_actions), jnp.float32) if greedy
+             else sampling_noise(key, real_pos, cfg.num_actions))
+    start = (jnp.full((b, n), NOOP, jnp.int32) if guess is None
+             else jnp.clip(to_positions(guess, order), 0, cfg.num_actions - 1).astype(jnp.int32))
+
+    def decide(actions_pos):
+        logits = _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay)
+        chosen = jnp.argmax(logits if greedy else logits + noise, axis=-1).astype(jnp.int32)
+        return jnp.where(real_pos, chosen, NOOP), logits
+
+    def unsettled(state):
+        passes, _, _, settled = state
+        return jnp.logical_not(settled) & (passes < cfg.jacobi_max_passes)
+
+    def iterate(state):
+        passes, actions_pos, _, _ = state
+        chosen, logits = decide(actions_pos)
+        return passes + 1, chosen, logits, jnp.all(chosen == actions_pos)
+
+    state0 = (jnp.int32(0), jnp.where(real_pos, start, NOOP),
+              jnp.zeros((b, n, cfg.num_actions), jnp.float32), jnp.bool_(False))
+    passes, _, logits, settled = lax.while_loop(unsettled, iterate, state0)
+
+    def from_fixed_point():
+        # The last pass's logits were computed from the joint action it reproduced.
+        action, logp, entropy = _choose(logits, noise, real_pos, greedy)
+        return _finish(action, logp, entropy, logits, real_pos, order)
+
+    def by_scan():
+        return decode_cached(network, params, obs_rep, agent_mask, order, key, greedy, geometry)
+
+    return lax.cond(settled, from_fixed_point, by_scan), passes, settled
 
 
 def _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay):

@@ -97,19 +97,24 @@ def _band_selector(width_in: int, width_out: int, k: int) -> np.ndarray:
     return sel
 
 
-def banded_conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
+def banded_conv2d(x: jax.Array, kernel: jax.Array, padding: str,
+                  block_width: int | None = None) -> jax.Array:
     """The same convolution as :func:`conv2d`, computed as one matrix product per layer.
 
-    Each output row is the ``k`` (padded) input rows it covers, flattened and concatenated
-    (``[k * W_p * C_in]``), times a banded matrix built from the kernel (``[k * W_p * C_in,
-    W_out * C_out]``, the kernel's taps placed on the diagonals; a row-Toeplitz matrix). For the
-    tiny network's 8-16 channels on 11x11 and 5x5 maps that does ~3-4x the convolution's
-    multiply-adds, but as a matmul of ``[B * H_out, k * W_p * C_in] @ [.., W_out * C_out]`` it
-    runs several times faster on CPU than XLA's convolution, whose inner products over 8
-    channels keep the vector units idle, and its gradient is two more matmuls plus a sum over
-    the band (autodiff, no slow in-loop convolution gradient).
+    Each output row is the ``k`` (padded) input rows it covers, flattened and concatenated, times
+    a banded matrix built from the kernel (the kernel's taps placed on the diagonals; a
+    row-Toeplitz matrix). Done over the whole row (``block_width`` None or >= ``W_out``) that is
+    ``[B * H_out, k * W_p * C_in] @ [k * W_p * C_in, W_out * C_out]``: ``W_p / k`` times the
+    convolution's multiply-adds (4.3x for the tiny network's 11x11 maps), but at matmul speed,
+    where XLA:CPU's convolution over 8 channels keeps the vector units idle; its gradient is two
+    more matmuls plus a sum over the band (autodiff, no slow in-loop convolution gradient).
 
-    Args/returns as :func:`conv2d`.
+    With ``block_width = b`` the output columns are cut into blocks of ``b`` (the last one
+    padded), each reading its ``b + k - 1`` input columns, and all blocks share one smaller band
+    matrix ``[k * (b + k - 1) * C_in, b * C_out]``: ``(b + k - 1) / k`` times the multiply-adds
+    (2x for ``b = 4``, ``k = 3``) in one matmul with ``ceil(W_out / b)`` times the rows.
+
+    Args/returns as :func:`conv2d`; ``block_width`` (static): columns per block, None = the row.
     """
     b, _, _, c_in = x.shape
     k, c_out = kernel.shape[0], kernel.shape[-1]
@@ -118,12 +123,23 @@ def banded_conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
         x = jnp.pad(x, ((0, 0), (lo, hi), (lo, hi), (0, 0)))
     h_p, w_p = x.shape[1], x.shape[2]
     h_out, w_out = h_p - k + 1, w_p - k + 1
-    rows = x.reshape(b, h_p, w_p * c_in)
-    covered = jnp.concatenate([rows[:, dy:dy + h_out] for dy in range(k)], -1)  # [B, H', k*W_p*C_in]
-    band = jnp.einsum("iod,ydcf->yicof", _band_selector(w_p, w_out, k), kernel)
-    band = band.reshape(k * w_p * c_in, w_out * c_out)
-    y = covered.reshape(b * h_out, k * w_p * c_in) @ band
-    return y.reshape(b, h_out, w_out, c_out)
+    width = w_out if block_width is None else max(1, min(block_width, w_out))
+    blocks = -(-w_out // width)
+    extra = blocks * width - w_out
+    if extra:  # zero columns so that the last block is whole; their outputs are dropped
+        x = jnp.pad(x, ((0, 0), (0, 0), (0, extra), (0, 0)))
+    span = width + k - 1
+    if blocks == 1:
+        rows = x.reshape(b, h_p, 1, w_p * c_in)
+    else:
+        rows = jnp.stack([x[:, :, j * width:j * width + span] for j in range(blocks)], 2)
+        rows = rows.reshape(b, h_p, blocks, span * c_in)
+    covered = jnp.concatenate([rows[:, dy:dy + h_out] for dy in range(k)], -1)  # [B, H', nb, k*span*C_in]
+    band = jnp.einsum("iod,ydcf->yicof", _band_selector(span, width, k), kernel)
+    band = band.reshape(k * span * c_in, width * c_out)
+    y = covered.reshape(b * h_out * blocks, k * span * c_in) @ band
+    y = y.reshape(b, h_out, blocks * width, c_out)
+    return y[:, :, :w_out] if extra else y
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))

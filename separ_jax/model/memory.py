@@ -37,14 +37,17 @@ from separ_jax.model.geometry import num_window_features
 RUNTIME_GB = 1.5
 """Resident memory of the process with its compiled programs, before any batch-sized array."""
 
-MEASURED_SLACK = 4.0
+MEASURED_SLACK = 2.25
 """Measured peak RSS / counted bytes of the batch-sized parts (rollout buffer + activations).
 
-Calibrated on ``benchmarks/train_throughput.py`` (tiny, N = 8 and N = 64, benchmarks/RESULTS.md
-"Speed and memory, part 1"): 1.78 GB and 3.43 GB measured against 0.06 GB and 0.47 GB counted
-give ``RSS = 1.5 GB + 4.0 x counted``. The factor is XLA's temporaries (the update's gathered
-minibatch copies, the shield's ``[B, N, A, 4]`` gathers, fused intermediates) and allocator
-slack that the counting leaves out; two loaded points, so read the estimate as +-30%."""
+Calibrated on ``benchmarks/train_throughput.py`` (tiny, the demo's 8 envs x 32 steps,
+benchmarks/RESULTS.md "Speed and memory, part 4"): peak RSS 1.34 / 2.77 / 6.11 GB at N = 8 / 64
+/ 256 (2 minibatches) and 4.38 GB at N = 512 (``model.remat``, 8 minibatches) against 0.06 /
+0.47 / 2.14 / 1.07 GB counted; the least-squares line is ``RSS = 1.56 GB + 2.24 x counted``,
+rounded here to ``1.5 + 2.25 x``: +26% / -5% / +4% / -10% on those four runs. The factor is
+XLA's temporaries (the update's gathered minibatch copies, the shield's ``[B, N, A, 4]``
+gathers, fused intermediates) and allocator slack that the counting leaves out; read the
+estimate as +-30% (CPU; a GPU's allocator differs)."""
 
 TRANSITION_WORDS = 18
 """Four-byte words per agent-step of a stored transition besides the observation."""
