@@ -33,7 +33,7 @@ from typing import Any
 from env import mazegen
 from env.errors import InputError
 from env.types import COLLISION_RULES, GOAL_REWARDS, REWARD_MODES, TASKS, EnvConfig
-from separ_jax.model.config import DECODINGS
+from separ_jax.model.config import DECODINGS, OBSERVATIONS
 from separ_jax.model.config import PRESETS as MODEL_PRESETS
 
 
@@ -96,6 +96,9 @@ class ModelSettings:
         the demo's whole training iteration at 64 agents is ~1.5x faster with ``jacobi`` on CPU
         (benchmarks/RESULTS.md "Speed and memory, part 4"). A run written before this key
         existed resumes with today's default: its actions do not depend on it.
+      observation: the planes the network reads (:attr:`separ_jax.model.config.ModelConfig.observation`):
+        ``full`` (SPEC §3.6's 13) or ``follower`` (obstacles, other agents, the own shortest
+        path: the SePar-Follower ablation; preset ``follower`` trains it by RL alone).
     """
 
     preset: str = "tiny"
@@ -103,13 +106,14 @@ class ModelSettings:
     shield: bool = True
     remat: bool = False
     decoding: str = "jacobi"
+    observation: str = "full"
 
     def model_config(self, fov: int):
         """The :class:`separ_jax.model.config.ModelConfig` these settings build (``fov``: m)."""
         from separ_jax.model.config import make_config
 
         return make_config(self.preset, fov=fov, bind=self.bind, shield=self.shield, remat=self.remat,
-                           decoding=self.decoding)
+                           decoding=self.decoding, observation=self.observation)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,6 +239,7 @@ CHOICES = {
     "loss.expert": EXPERTS,
     "model.preset": tuple(MODEL_PRESETS),
     "model.decoding": DECODINGS,
+    "model.observation": OBSERVATIONS,
 }
 # Range checks of the training keys; ``env.*`` values are checked by EnvConfig.__post_init__.
 POSITIVE = {"iterations", "chunk", "num_envs", "rollout_steps", "checkpoint_every",
@@ -273,6 +278,9 @@ PRESETS: dict[str, dict[str, Any]] = {
               "ppo.epochs": 1, "ppo.minibatches": 1},
     "bc_only": {"loss.rl_weight": 0.0, "loss.bc_weight": 1.0, "loss.bc_weight_final": 1.0},
     "rl_only": {"loss.rl_weight": 1.0, "loss.bc_weight": 0.0, "loss.bc_weight_final": 0.0},
+    # The paper's SePar-Follower: SePar's network on Follower's observation, trained by RL alone.
+    "follower": {"model.observation": "follower", "loss.rl_weight": 1.0, "loss.bc_weight": 0.0,
+                 "loss.bc_weight_final": 0.0},
 }
 
 

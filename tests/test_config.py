@@ -44,6 +44,15 @@ def test_presets_and_overrides_compose(tmp_path):
     assert cfg.ppo.lr == 3e-4 and cfg.env.num_agents == 6 and cfg.loss.order == "random"  # --set wins
 
 
+def test_follower_preset_is_separ_on_followers_observation_by_rl_alone():
+    cfg = resolve_config("follower")
+    assert cfg.model.observation == "follower" and cfg.model.model_config(cfg.env.fov).input_planes == (0, 3, 6)
+    assert cfg.loss.rl_weight == 1.0 and cfg.loss.bc_weight == 0.0 == cfg.loss.bc_weight_final
+    assert resolve_config("demo").model.observation == "full"
+    with pytest.raises(InputError, match="model.observation"):
+        resolve_config("demo", None, ["model.observation=partial"])
+
+
 def test_toml_round_trip(tmp_path):
     cfg = resolve_config("demo", None, ["env.map=a \"quoted\" path.map", "ppo.clip=0.1"])
     path = tmp_path / "config.toml"

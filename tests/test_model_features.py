@@ -188,3 +188,31 @@ def test_remat_changes_no_value_and_no_gradient():
     np.testing.assert_allclose(loss(remat)(PARAMS), loss(plain)(PARAMS), rtol=1e-6)
     for a, b in zip(jax.tree.leaves(jax.grad(loss(remat))(PARAMS)), jax.tree.leaves(jax.grad(loss(plain))(PARAMS))):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_follower_observation_reads_only_obstacles_other_agents_and_own_path():
+    """``observation = "follower"`` (SePar-Follower): the first convolution has 3 input channels,
+    and the features change with planes 0 (obstacles), 3 (other agents) and 6 (own path) and
+    with no other plane."""
+    from separ_jax.model.config import FOLLOWER_PLANES
+
+    model = SeparModel(make_config("tiny", fov=FOV, observation="follower"))
+    params = model.init(jax.random.PRNGKey(0))
+    kernel = params["params"]["features"]["vgg1_conv0"]["kernel"]
+    assert kernel.shape[2] == len(FOLLOWER_PLANES) == 3
+    features = jax.jit(model.features)
+    zero, reset = model.initial_carry(B, N), jnp.zeros((B, N), bool)
+    obs = binary_obs(11)
+    base = np.asarray(features(params, jnp.asarray(obs), zero, reset).z)
+    for plane in range(13):
+        flipped = obs.copy()
+        flipped[:, :, plane] = 1.0 - flipped[:, :, plane]
+        moved = np.asarray(features(params, jnp.asarray(flipped), zero, reset).z)
+        assert (np.abs(moved - base).max() > 0) == (plane in FOLLOWER_PLANES), plane
+
+
+def test_unknown_observation_is_one_clear_error():
+    from env.errors import InputError
+
+    with pytest.raises(InputError, match="model observation='bogus'"):
+        make_config("tiny", observation="bogus")

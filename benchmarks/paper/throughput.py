@@ -40,9 +40,9 @@ ABLATIONS = {
                "--policy rl_only=DIR",
     "bc_only": "no checkpoint given: train one with `separ train --preset bc_only --set env.map=MAP` and pass "
                "--policy bc_only=DIR",
-    "follower": "no checkpoint given: SePar-Follower (SePar's network on Follower's observation, LaCAM2 paths "
-                "in it, trained by RL without imitation) needs an observation option this repository does not "
-                "have; pass --policy follower=SPEC for one trained elsewhere",
+    "follower": "no checkpoint given: SePar-Follower (SePar's network on Follower's observation: obstacles, other "
+                "agents and the own shortest path, model.observation = follower; trained by RL alone): train one with "
+                "`separ train --preset follower --set env.map=MAP` and pass --policy follower=DIR",
 }
 PAPER = ("SePar paper: above 128 agents SePar keeps 50-90% of LaCAM2's throughput; SCRIMP and PRIMAL2 reach "
          "7-15% of SePar's (no per-N numbers are published in ../shared/anchors for these maps)")

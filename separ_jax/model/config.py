@@ -57,6 +57,11 @@ class ModelConfig:
         (:func:`~separ_jax.model.decoding.decode_cached`); ``jacobi`` — fixed-point iteration of
         whole teacher-forced passes (:func:`~separ_jax.model.decoding.decode_jacobi`), a few
         parallel passes instead of N dependent steps.
+      observation: which observation planes the feature extractor reads: ``full`` (all 13 of
+        SPEC §3.6) or ``follower`` (:data:`FOLLOWER_PLANES`: obstacles, the other agents and the
+        agent's own shortest path — Follower's observation, for the paper's SePar-Follower
+        ablation). The model still takes ``[..., 13, m, m]`` observations; ``follower`` drops
+        the other planes before the first convolution, whose kernel then has 3 input channels.
       jacobi_max_passes: the most teacher-forced passes Jacobi decoding runs before it hands an
         unsettled joint action to the cached scan (same answer; bounds the worst case).
       bind: bound predecessor tokens (SPEC §5, :mod:`separ_jax.model.geometry`): a decided
@@ -86,6 +91,7 @@ class ModelConfig:
     decode_unroll: int = 1
     decoding: str = "scan"
     jacobi_max_passes: int = 8
+    observation: str = "full"
     bind: bool = False
     bind_window: int = 2
     shield: bool = False
@@ -98,6 +104,13 @@ class ModelConfig:
     def uses_geometry(self) -> bool:
         """Whether decoding reads the agents' grid positions (``bind`` or ``shield``)."""
         return self.bind or self.shield
+
+    @property
+    def input_planes(self) -> tuple[int, ...]:
+        """The observation planes the CNN reads (indices into the ``obs_channels`` planes)."""
+        if self.observation == "follower":
+            return FOLLOWER_PLANES
+        return tuple(range(self.obs_channels))
 
     @property
     def head_dim(self) -> int:
@@ -117,6 +130,16 @@ class ModelConfig:
 DECODINGS = ("scan", "jacobi")
 """Values of :attr:`ModelConfig.decoding`."""
 
+OBSERVATIONS = ("full", "follower")
+"""Values of :attr:`ModelConfig.observation`."""
+
+FOLLOWER_PLANES = (0, 3, 6)
+"""Follower's observation within SPEC §3.6's planes: obstacles (0), the other agents' positions
+(3) and the agent's own shortest path (6, the next ``m // 2`` cells towards its goal). Follower
+(Skrynnik et al., 2024) draws its planner's path into the obstacle plane of a 2-plane input and
+plans with congestion-aware A*; here the path is the shared shortest path
+(:func:`env.paths.predict_paths`) on a plane of its own."""
+
 
 def validate_config(cfg: ModelConfig) -> None:
     """Raise :class:`InputError` (one line naming the field) if ``cfg`` cannot build a network."""
@@ -131,6 +154,11 @@ def validate_config(cfg: ModelConfig) -> None:
         value = getattr(cfg, name)
         if not isinstance(value, int) or value < 1:
             raise InputError(f"model {name}={value!r}: must be a positive integer")
+    if cfg.observation not in OBSERVATIONS:
+        raise InputError(f"model observation={cfg.observation!r}: must be one of {', '.join(OBSERVATIONS)}")
+    if cfg.observation == "follower" and cfg.obs_channels <= max(FOLLOWER_PLANES):
+        raise InputError(f"model observation=follower reads planes {FOLLOWER_PLANES}: needs obs_channels "
+                         f"> {max(FOLLOWER_PLANES)}, got {cfg.obs_channels}")
     if cfg.decoding not in DECODINGS:
         raise InputError(f"model decoding={cfg.decoding!r}: must be one of {', '.join(DECODINGS)}")
     for name in ("bind", "shield", "remat"):

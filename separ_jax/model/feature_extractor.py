@@ -52,7 +52,8 @@ class FeatureExtractor(nn.Module):
 
         Args:
           obs: ``[..., 13, m, m]`` observations, any float or integer dtype (cast to float32
-            as-is: no rescaling, so a uint8 observation must already hold the plane values).
+            as-is: no rescaling, so a uint8 observation must already hold the plane values);
+            with ``config.observation = "follower"`` only planes 0, 3 and 6 are read.
         Returns:
           ``[..., F]`` float32 LSTM input ``ReLU(x0 + x1)``.
         """
@@ -62,8 +63,10 @@ class FeatureExtractor(nn.Module):
             raise ValueError(f"observation shape {obs.shape}: expected [..., {expect}] "
                              f"(channels, fov, fov) for this model config")
         lead = obs.shape[:-3]
-        x = obs.astype(jnp.float32).reshape((-1, *expect))
-        x = jnp.transpose(x, (0, 2, 3, 1))  # channels-last for nn.Conv
+        x = obs.reshape((-1, *expect))
+        if cfg.observation != "full":  # e.g. Follower's planes only (ModelConfig.observation)
+            x = x[:, jnp.asarray(cfg.input_planes)]
+        x = jnp.transpose(x.astype(jnp.float32), (0, 2, 3, 1))  # channels-last for nn.Conv
         for block in (self.block1, self.block2):
             for layer in block:
                 x = nn.relu(layer(x))

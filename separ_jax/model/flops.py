@@ -57,7 +57,7 @@ def feature_flops(cfg: ModelConfig) -> int:
     c1, c2 = cfg.conv_channels
     s1, s2 = cfg.fov, cfg.fov // 2
     conv3 = lambda s, cin, cout: 2 * s * s * 9 * cin * cout
-    total = conv3(s1, cfg.obs_channels, c1) + 2 * conv3(s1, c1, c1)
+    total = conv3(s1, len(cfg.input_planes), c1) + 2 * conv3(s1, c1, c1)
     total += conv3(s2, c1, c2) + 2 * conv3(s2, c2, c2)
     total += 2 * cfg.pooled_size ** 2 * c2 * cfg.feature_dim  # last conv -> 1x1
     total += 2 * _dense(cfg.feature_dim, cfg.feature_dim)  # two FC layers
