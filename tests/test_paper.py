@@ -291,4 +291,4 @@ def test_cli_writes_json_markdown_png(capsys, tmp_path, policy_file):
     assert result["machine"]["cpu_count"] >= 1 and result["wall_s"] > 0 and result["quick"] is False
     assert "| warehouse_tiny |" in (out / "ood.md").read_text()
     if plotting.missing() is None:
-        assert (out / "ood.png").stat().st_size > 0 and result["files"]["png"] == str(out / "ood.png")
+        assert (out / "ood.png").stat().st_size > 0 and result["files"]["png"] == "ood.png"

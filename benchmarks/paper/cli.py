@@ -83,9 +83,9 @@ def main(argv: Optional[list[str]] = None) -> int:
 def write_outputs(name: str, module, result: dict, out, argv: list[str], quick: bool, log=lambda *_: None) -> dict:
     """Writes ``NAME.png`` (if matplotlib is there), ``NAME.md`` and ``NAME.json`` into ``out``.
 
-    Adds ``command``, ``quick``, ``machine`` and ``files`` (``json``, ``md``, ``png`` paths; ``png``
-    None with ``png_missing`` the reason) to ``result``. Returns ``files`` plus the JSON text and
-    the Markdown (keys ``_json_text``, ``_markdown``).
+    Adds ``command``, ``quick``, ``machine`` and ``files`` (``json``, ``md``, ``png``: the file
+    names in ``out``; ``png`` None with ``png_missing`` the reason) to ``result``. Returns the
+    files' paths (same keys) plus the JSON text and the Markdown (``_json_text``, ``_markdown``).
     """
     from . import plotting
     from .common import machine, to_json, write_text
@@ -99,7 +99,8 @@ def write_outputs(name: str, module, result: dict, out, argv: list[str], quick: 
     files = {"json": str(paths["json"]), "md": str(paths["md"]), "png": None if reason else str(paths["png"])}
     if reason:
         files["png_missing"] = reason
-    result["files"] = files
+    # The JSON names its sibling files, not this machine's absolute paths.
+    result["files"] = {k: (v if k == "png_missing" or v is None else paths[k].name) for k, v in files.items()}
     markdown = module.markdown(result) + f"\nCommand: `{result['command']}`; wall {result.get('wall_s', 0):.0f} s.\n"
     write_text(paths["md"], markdown)
     text = to_json(result)
