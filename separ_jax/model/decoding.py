@@ -110,6 +110,26 @@ def sampling_noise(key: jax.Array, real_pos: jax.Array, num_actions: int) -> jax
     return by_rank[rank, jnp.arange(b)[:, None]]
 
 
+def _in_positions(cfg, obs_rep: jax.Array, agent_mask: jax.Array, order: jax.Array,
+                  geometry: Geometry | None):
+    """``(rep_pos [B, N, d], real_pos [B, N], layout or None)``: every decoder's inputs in
+    position layout."""
+    rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
+    return rep_pos, real_pos, _layout(cfg, geometry, order, real_pos)
+
+
+def _decision_noise(cfg, key: jax.Array | None, real_pos: jax.Array, greedy: bool) -> jax.Array:
+    """``[B, N, A]`` Gumbel noise of sampled decoding (:func:`sampling_noise`), zeros when greedy."""
+    if greedy:
+        return jnp.zeros((*real_pos.shape, cfg.num_actions), jnp.float32)
+    return sampling_noise(key, real_pos, cfg.num_actions)
+
+
+def _actions_in_positions(cfg, actions: jax.Array, order: jax.Array) -> jax.Array:
+    """Agent-layout actions ``[B, N]`` -> int32 position layout, clipped to valid actions."""
+    return jnp.clip(to_positions(actions, order), 0, cfg.num_actions - 1).astype(jnp.int32)
+
+
 def _choose(logits: jax.Array, noise: jax.Array, real: jax.Array, greedy: bool):
     """``logits, noise [..., A]``, ``real [...]`` -> (action, log-prob, entropy), each ``[...]``."""
     logp_all = jax.nn.log_softmax(logits, axis=-1)
@@ -146,11 +166,9 @@ def decode_cached(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
     """
     cfg = network.config
     b, n, _ = obs_rep.shape
-    rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
-    lay = _layout(cfg, geometry, order, real_pos)
+    rep_pos, real_pos, lay = _in_positions(cfg, obs_rep, agent_mask, order, geometry)
     table, q_cross = network.apply(params, rep_pos, method=SeparNetwork.decoder_prepare)
-    noise = (jnp.zeros((b, n, cfg.num_actions), jnp.float32) if greedy
-             else sampling_noise(key, real_pos, cfg.num_actions))
+    noise = _decision_noise(cfg, key, real_pos, greedy)
 
     def pos_major(x):  # scan iterates over the leading axis
         return jnp.swapaxes(x, 0, 1)
@@ -220,12 +238,10 @@ def decode_jacobi(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
     """
     cfg = network.config
     b, n, _ = obs_rep.shape
-    rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
-    lay = _layout(cfg, geometry, order, real_pos)
-    noise = (jnp.zeros((b, n, cfg.num_actions), jnp.float32) if greedy
-             else sampling_noise(key, real_pos, cfg.num_actions))
+    rep_pos, real_pos, lay = _in_positions(cfg, obs_rep, agent_mask, order, geometry)
+    noise = _decision_noise(cfg, key, real_pos, greedy)
     start = (jnp.full((b, n), NOOP, jnp.int32) if guess is None
-             else jnp.clip(to_positions(guess, order), 0, cfg.num_actions - 1).astype(jnp.int32))
+             else _actions_in_positions(cfg, guess, order))
 
     def decide(actions_pos):
         logits = _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay)
@@ -286,9 +302,8 @@ def decode_teacher_forced(network: SeparNetwork, params, obs_rep: jax.Array,
       and whose log-probs equal :func:`decode_cached`'s for the same actions and order.
     """
     cfg = network.config
-    rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
-    actions_pos = jnp.clip(to_positions(actions, order), 0, cfg.num_actions - 1).astype(jnp.int32)
-    lay = _layout(cfg, geometry, order, real_pos)
+    rep_pos, real_pos, lay = _in_positions(cfg, obs_rep, agent_mask, order, geometry)
+    actions_pos = _actions_in_positions(cfg, actions, order)
     logits = _teacher_logits(network, params, rep_pos, real_pos, actions_pos, lay)
     logp_all = jax.nn.log_softmax(logits, axis=-1)
     logp = jnp.take_along_axis(logp_all, actions_pos[..., None], axis=-1)[..., 0]
@@ -309,10 +324,8 @@ def decode_full_recompute(network: SeparNetwork, params, obs_rep: jax.Array,
     """
     cfg = network.config
     b, n, _ = obs_rep.shape
-    rep_pos, real_pos = to_positions(obs_rep, order), to_positions(agent_mask, order)
-    lay = _layout(cfg, geometry, order, real_pos)
-    noise = (jnp.zeros((b, n, cfg.num_actions), jnp.float32) if greedy
-             else sampling_noise(key, real_pos, cfg.num_actions))
+    rep_pos, real_pos, lay = _in_positions(cfg, obs_rep, agent_mask, order, geometry)
+    noise = _decision_noise(cfg, key, real_pos, greedy)
 
     def body(actions_pos, pos):
         # Row pos reads only positions < pos, which are decided; later entries are placeholders.
