@@ -399,8 +399,8 @@ def _successor(prob: Problem, cfg: jax.Array, keys: jax.Array, cand: jax.Array, 
     hw = prob.blocked.shape[1]
     occupant = jax.vmap(lambda c: jnp.full((hw,), pibt.NIL, jnp.int32).at[c].set(jnp.arange(n, dtype=jnp.int32)))(cfg)
     if swap:
-        partners = _swap_partners(prob, cfg, keys, cand, occupant)
-        nxt = _swap_search(keys, cand, cfg, occupant, order, fixed, partners)
+        partners = swap_partners(prob, cfg, keys, cand, occupant)
+        nxt = swap_search(keys, cand, cfg, occupant, order, fixed, partners)
     else:
         last, _, _ = pibt._search_loop(keys, cfg, occupant, order, width, fixed=fixed)
         # ``last`` is the key taken (unique per agent) or _FAILED (the agent stays).
@@ -420,7 +420,7 @@ def _successor(prob: Problem, cfg: jax.Array, keys: jax.Array, cand: jax.Array, 
 _R, _P = 0, 1  # walker kinds: "swap required" and "swap possible" (lacam3's two corridor walks)
 
 
-def _swap_partners(prob: Problem, cfg: jax.Array, keys: jax.Array, cand: jax.Array, occupant: jax.Array):
+def swap_partners(prob: Problem, cfg: jax.Array, keys: jax.Array, cand: jax.Array, occupant: jax.Array):
     """The static part of lacam3's ``is_swap_required_and_possible`` for every agent of B configurations.
 
     For agent i with best candidate ``first`` (its first in trial order) standing at ``here``:
@@ -513,7 +513,7 @@ _NONE_TAKEN = -1
 _REVERSE = 62  # a reversed key: 62 - key (keys <= 43, so reversed keys stay in 19..62 < INVALID_KEY)
 
 
-def _swap_search(keys: jax.Array, cand: jax.Array, here: jax.Array, occupant: jax.Array, order: jax.Array,
+def swap_search(keys: jax.Array, cand: jax.Array, here: jax.Array, occupant: jax.Array, order: jax.Array,
                  fixed: jax.Array, partners) -> jax.Array:
     """lacam3's ``funcPIBT`` with swap, for B configurations: the next cells ``[B, N]`` int32.
 

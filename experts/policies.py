@@ -1,4 +1,5 @@
-"""The baselines as policies of the rollout engine (:mod:`env.rollout`): PIBT, LaCAM and uniform random.
+"""The baselines as policies of the rollout engine (:mod:`env.rollout`): PIBT, PIBT with swap, LaCAM
+and uniform random.
 
 ::
 
@@ -20,9 +21,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from env.types import NUM_ACTIONS, EnvState
-from experts import lacam, pibt
+from experts import lacam, pibt, pibt_swap
 
-BASELINES = ("pibt", "random", "lacam")
+BASELINES = ("pibt", "random", "lacam", "pibt_swap")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,18 @@ class PIBTPolicy:
             params_axis: Optional[int] = None):
         """One PIBT plan per environment: ``(actions [B, N], state, {})``; no randomness."""
         actions, state = jax.vmap(pibt.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state)
+        return actions, state, {}
+
+
+@dataclasses.dataclass(frozen=True)
+class PIBTSwapPolicy(PIBTPolicy):
+    """PIBT with lacam3's swap operation (:mod:`experts.pibt_swap`): PIBT's tie-breaks and
+    priorities, and agents that pass each other in corridors, so MAPD does not gridlock."""
+
+    def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
+            params_axis: Optional[int] = None):
+        """One plan per environment: ``(actions [B, N], state, {})``; no randomness."""
+        actions, state = jax.vmap(pibt_swap.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state)
         return actions, state, {}
 
 
@@ -175,10 +188,12 @@ class LaCAMPolicy:
 
 def baseline_policy(name: str, num_agents: int, lacam_config: Optional[lacam.LaCAMConfig] = None,
                     replan_every: int = 0):
-    """``pibt`` (alias ``expert``), ``random`` or ``lacam`` as a policy object (``lacam_config``
-    and ``replan_every`` configure :class:`LaCAMPolicy`)."""
+    """``pibt`` (alias ``expert``), ``pibt_swap``, ``random`` or ``lacam`` as a policy object
+    (``lacam_config`` and ``replan_every`` configure :class:`LaCAMPolicy`)."""
     if name in ("pibt", "expert"):
         return PIBTPolicy(num_agents)
+    if name == "pibt_swap":
+        return PIBTSwapPolicy(num_agents)
     if name == "random":
         return RandomPolicy(num_agents)
     if name == "lacam":

@@ -165,7 +165,9 @@ class LossSettings:
       advantage: ``per_agent`` (SPEC §6: agent i's ratio weighted by the GAE of its own reward
         under ``env.reward_mode`` with its own value, normalised over the batch) or ``joint``
         (the mean over agents of those advantages, every agent weighted by the team's).
-      expert: the BC teacher: ``pibt`` (one-step PIBT) or ``lacam`` (``env.task`` mapf/lmapf
+      expert: the BC teacher: ``pibt`` (one-step PIBT), ``pibt_swap`` (one-step PIBT with
+        lacam3's swap operation, :mod:`experts.pibt_swap`: agents pass each other in corridors
+        and at dead ends, where plain PIBT gridlocks in MAPD) or ``lacam`` (``env.task`` mapf/lmapf
         only): the label of a state is the first move of a LaCAM plan from its configuration
         to the current goals, replanned when the configuration leaves the plan or a goal
         changes, PIBT where no plan was found (:class:`separ_jax.train.LaCAMLabelled`). The
@@ -224,7 +226,7 @@ class TrainConfig:
 ORDERS = ("index", "random", "priority", "commit")
 BC_SOURCES = ("visited", "expert", "both")
 ADVANTAGES = ("per_agent", "joint")
-EXPERTS = ("pibt", "lacam")
+EXPERTS = ("pibt", "lacam", "pibt_swap")
 
 # Choice-valued keys. The env's lists are env/types.py's (EnvConfig also checks them itself);
 # the model presets are the model's own.

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from env.types import EnvState
-from experts import pibt
+from experts import pibt, pibt_swap
 from separ_jax.config import ORDERS
 from separ_jax.model.api import SeparModel
 from separ_jax.model.geometry import Geometry
@@ -87,7 +87,10 @@ class SeparPolicy:
       order: decoding order ``index`` | ``random`` | ``priority`` | ``commit`` (see
         :func:`decoding_order`; ``commit`` runs PIBT on every state, labels or not).
       mode: ``sample`` | ``greedy`` | ``expert`` (see the module docstring).
-      labels: compute PIBT's action on every state (``extras["expert_actions"]``).
+      labels: compute the expert's action on every state (``extras["expert_actions"]``).
+      expert: whose actions the labels are: ``pibt`` (:mod:`experts.pibt`) or ``pibt_swap``
+        (PIBT with swap, :mod:`experts.pibt_swap`; ``loss.expert = pibt_swap``). The decoding
+        order ``commit`` and the Jacobi guess stay plain PIBT's either way.
     """
 
     model: SeparModel
@@ -96,12 +99,15 @@ class SeparPolicy:
     order: str = "index"
     mode: str = "sample"
     labels: bool = False
+    expert: str = "pibt"
 
     def __post_init__(self):
         if self.order not in ORDERS:
             raise ValueError(f"order {self.order!r} is not one of {', '.join(ORDERS)}")
         if self.mode not in MODES:
             raise ValueError(f"mode {self.mode!r} is not one of {', '.join(MODES)}")
+        if self.expert not in ("pibt", "pibt_swap"):
+            raise ValueError(f"expert {self.expert!r} is not one of pibt, pibt_swap")
         if self.mode == "expert" and not self.labels:
             raise ValueError("mode 'expert' acts with the expert's labels: set labels=True")
 
@@ -128,6 +134,8 @@ class SeparPolicy:
                 env_params, env_states, state.expert)
         elif self.labels:
             labels, expert_state = jax.vmap(pibt.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state.expert)
+        if self.labels and self.expert == "pibt_swap":
+            labels, _ = jax.vmap(pibt_swap.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state.expert)
         order = decoding_order(self.order, k_order, env_params, env_states, state.expert, params_axis, commit)
         geometry = geometry_of(env_params, env_states, params_axis) if self.model.config.uses_geometry else None
         if self.mode == "expert":
@@ -136,8 +144,8 @@ class SeparPolicy:
             log_probs = values = jnp.zeros((b, n), jnp.float32)
         else:
             greedy = self.mode == "greedy"
-            # PIBT's plan (when this step made one) is Jacobi decoding's starting guess: a policy
-            # trained to imitate it settles in a few passes; the actions do not depend on it.
+            # The expert's plan (when this step made one) is Jacobi decoding's starting guess: a
+            # policy trained to imitate it settles in a few passes; the actions do not depend on it.
             out = self.model.act(params, obs, state.carry, state.reset, None, order, None if greedy else k_act,
                                  greedy=greedy, geometry=geometry, guess=labels)
             actions, log_probs, values, carry = out.actions, out.log_probs, out.values, out.carry

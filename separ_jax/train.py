@@ -237,8 +237,11 @@ class Trainer:
         self.tables = self._tables(self.env)
         self.model = SeparModel(config.model.model_config(config.env.fov))
         n, fov = config.env.num_agents, config.env.fov
-        self.behaviour = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="sample", labels=True)
-        self.expert_driven = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="expert", labels=True)
+        labeller = "pibt_swap" if config.loss.expert == "pibt_swap" else "pibt"
+        self.behaviour = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="sample", labels=True,
+                                     expert=labeller)
+        self.expert_driven = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="expert", labels=True,
+                                         expert=labeller)
         if config.loss.expert == "lacam":  # BC labels (and the expert stream's moves) from LaCAM
             self.behaviour = LaCAMLabelled.for_env(self.behaviour, config.env.max_steps)
             self.expert_driven = LaCAMLabelled.for_env(self.expert_driven, config.env.max_steps)

@@ -143,3 +143,16 @@ def test_cli_init_from_a_missing_policy_is_one_line_and_writes_nothing(capsys, t
     status = main(["train", "--preset", "smoke", "--set", f"init_from={tmp_path / 'none'}", "--out", str(out)])
     assert_one_line_error(status, capsys.readouterr().err, "init_from: ", "none", "no such checkpoint file")
     assert not out.exists()
+
+
+def test_ship_after_takes_the_shipped_stages_and_refuses_another_start(trained, monkeypatch):
+    # --after NAME: a run that started from pretrained:NAME continues NAME's curriculum (NAME's
+    # card's stages come first); one that did not is refused with one line naming it.
+    from separ_jax.pretrained import ship
+
+    with pytest.raises(InputError, match="--after warehouse_small: .* not pretrained:warehouse_small"):
+        ship.earlier_stages("warehouse_small", trained)
+    real = ship.stage_facts
+    started = lambda d: {**real(d), "config": {**real(d)["config"], "init_from": "pretrained:warehouse_small"}}
+    monkeypatch.setattr(ship, "stage_facts", started)
+    assert ship.earlier_stages("warehouse_small", trained) == pretrained.card("warehouse_small")["stages"]

@@ -224,6 +224,16 @@ def pibt_runner(env) -> Callable:
     return lambda keys: run(env.params, keys)
 
 
+def pibt_swap_runner(env) -> Callable:
+    """``fn(keys [B]) -> metrics [B]`` of PIBT with swap (:mod:`experts.pibt_swap`): the MAPD
+    yardstick that does not gridlock at the warehouse stations as plain PIBT does."""
+    from env.rollout import make_evaluation
+    from experts.policies import PIBTSwapPolicy
+
+    run = make_evaluation(env, PIBTSwapPolicy(env.num_agents))
+    return lambda keys: run(None, env.params, None, keys)[0]
+
+
 def mapd_env(policy: TrainedPolicy, map_name: str, agents: int, steps: int, grid_cache: Optional[dict] = None):
     """The MAPD :class:`env.environment.Environment` of ``map_name`` with N = ``agents`` and
     T = ``steps``, the other env settings the policy's training ones (as ``separ eval

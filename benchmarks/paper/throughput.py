@@ -10,6 +10,10 @@ For each map and each N, on the same ``episodes`` instances (the keys of ``seed`
 * ``separ_greedy_no_shield`` (the checkpoint has the shield) or ``separ_greedy_shield`` (it has
   not): greedy with the shield switched the other way (a decoding mask only, no parameters);
 * ``pibt``: the jittable PIBT expert;
+* ``pibt_swap``: PIBT with lacam3's swap operation (:mod:`experts.pibt_swap`). Plain PIBT
+  gridlocks in long MAPD episodes on these maps (the border stations are dead ends an agent can
+  leave only through the next agent's cell), so PIBT's throughput over 2,000 steps is mostly
+  that of its first few hundred; PIBT with swap keeps delivering and is the stronger yardstick;
 * ablations (``--policy NAME=SPEC``, greedy): ``rl_only``, ``bc_only``, ``follower`` (SePar-
   Follower) and any other name given; a known ablation without a checkpoint is reported as
   ``{"available": false, "reason": ...}``.
@@ -17,7 +21,7 @@ For each map and each N, on the same ``episodes`` instances (the keys of ``seed`
 The metric is the environment's own ``throughput``: goals reached per step, pickups and drop-offs
 both counting (as ``separ eval`` and :func:`separ_jax.evaluate.compare_with_expert` report it);
 ``deliveries_per_step`` beside it. Each row's ``ratio_to_pibt`` = its throughput / PIBT's on the
-same map, N and instances. Episodes: 2,000 steps by default (``--steps 20000`` as the paper).
+same map, N and instances, ``ratio_to_pibt_swap`` the same against PIBT with swap. Episodes: 2,000 steps by default (``--steps 20000`` as the paper).
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ import argparse
 from typing import Callable, Optional
 
 from .common import (TrainedPolicy, add_episode_arguments, checkpoint_specs, episode_settings, evaluate_on,
-                     load_trained, mapd_env, md_table, named_specs, pibt_runner, ratio, separ_runner)
+                     load_trained, mapd_env, md_table, named_specs, pibt_runner, pibt_swap_runner, ratio,
+                     separ_runner)
 from . import plotting
 
 NAME = "throughput"
@@ -120,6 +125,7 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
             **({"separ_sampled": "sampled actions, as trained"} if sampled else {}),
             shield_name: f"greedy, shield {'off' if policy.config.model.shield else 'on'}",
             "pibt": "the PIBT expert",
+            "pibt_swap": "PIBT with swap (experts/pibt_swap.py)",
             **{name: f"ablation {name}, greedy as trained" for name in ablations},
         }
         for n in agents:
@@ -132,14 +138,16 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
             for name, ablation in ablations.items():
                 runs[name] = separ_runner(ablation, env, True)  # the same env: the same instances
             runs["pibt"] = pibt_runner(env)
+            runs["pibt_swap"] = pibt_swap_runner(env)
             results = evaluate_on(env, runs, keys, log)
-            pibt_tp = results["pibt"]["throughput"]
+            pibt_tp, swap_tp = results["pibt"]["throughput"], results["pibt_swap"]["throughput"]
             for name, m in results.items():
                 rows.append({"map": map_name, "agents": n, "policy": name, "throughput": m["throughput"],
                              "throughput_std": m["throughput_std"], "deliveries_per_step": m["deliveries_per_step"],
                              "collisions": m["collisions"], "blocked_per_agent_step": m["blocked_per_agent_step"],
                              "episodes": m["episodes"], "wall_s": m["wall_s"],
-                             "ratio_to_pibt": ratio(m["throughput"], pibt_tp)})
+                             "ratio_to_pibt": ratio(m["throughput"], pibt_tp),
+                             "ratio_to_pibt_swap": ratio(m["throughput"], swap_tp)})
     ablation_report = {name: {"available": True, **p.describe()} for name, p in ablations.items()}
     for name, reason in ABLATIONS.items():
         ablation_report.setdefault(name, {"available": False, "reason": reason})
@@ -147,7 +155,8 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
         "experiment": NAME,
         "settings": {"maps": maps, "agents": agents, "steps": steps, "episodes": episodes, "seed": seed,
                      "task": "mapd", "metric": "throughput: goals reached per step (pickups and drop-offs), "
-                                               "the environment's own; ratio_to_pibt on the same instances"},
+                                               "the environment's own; ratio_to_pibt and ratio_to_pibt_swap on the same "
+                                               "instances"},
         "policies": {m: policies[m].describe() for m in maps},
         "variants": variants,
         "ablations": ablation_report,
@@ -160,6 +169,14 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
 
 def _policies_in(rows: list[dict], map_name: str) -> list[str]:
     return list(dict.fromkeys(r["policy"] for r in rows if r["map"] == map_name))
+
+
+def _percents(name: str, row: dict) -> str:
+    """`` (x% / y%)``: the row's throughput against PIBT's and PIBT with swap's ("" for those two)."""
+    if name in ("pibt", "pibt_swap"):
+        return ""
+    pct = lambda x: "-" if x is None else f"{100 * x:.0f}%"
+    return f" ({pct(row.get('ratio_to_pibt'))} / {pct(row.get('ratio_to_pibt_swap'))})"
 
 
 def markdown(result: dict) -> str:
@@ -181,11 +198,10 @@ def markdown(result: dict) -> str:
             cells = [str(n)]
             for name in names:
                 r = by.get(name)
-                cells.append("-" if r is None else f"{r['throughput']:.3f}" + (
-                    "" if name == "pibt" or r["ratio_to_pibt"] is None else f" ({100 * r['ratio_to_pibt']:.0f}%)"))
+                cells.append("-" if r is None else f"{r['throughput']:.3f}" + _percents(name, r))
             table.append(cells)
         out += [md_table(["N"] + names, table), "",
-                "Cells: goals per step (percent of PIBT's on the same instances).", ""]
+                "Cells: goals per step (percent of PIBT's / of PIBT with swap's on the same instances).", ""]
     out += ["## Ablations", ""]
     for name, a in result["ablations"].items():
         out.append(f"- `{name}`: " + (f"`{a['spec']}`" if a["available"] else f"not available: {a['reason']}"))
@@ -197,7 +213,7 @@ def plot(result: dict, path: str) -> Optional[str]:
     """Throughput vs N per map (top) and each policy / PIBT (bottom). ``None`` when written,
     else why not (:func:`plotting.line_plot`)."""
     s = result["settings"]
-    tops, bottoms = [], []
+    tops, bottoms, swaps = [], [], []
     for map_name in s["maps"]:
         names = _policies_in(result["rows"], map_name)
         rows = [r for r in result["rows"] if r["map"] == map_name]
@@ -207,8 +223,13 @@ def plot(result: dict, path: str) -> Optional[str]:
         tops.append(plotting.Panel(f"{map_name}: MAPD throughput", "agents", "goals per step", series("throughput"),
                                    logx=True, xticks=s["agents"], ylim=(0, None)))
         bottoms.append(plotting.Panel(f"{map_name}: fraction of PIBT", "agents", "throughput / PIBT's",
-                                      series("ratio_to_pibt", skip=("pibt",)), logx=True, xticks=s["agents"],
-                                      hline=1.0, ylim=(0, None)))
-    return plotting.line_plot(path, tops + bottoms, f"MAPD throughput, {s['steps']}-step episodes "
+                                      series("ratio_to_pibt", skip=("pibt", "pibt_swap")), logx=True,
+                                      xticks=s["agents"], hline=1.0, ylim=(0, None)))
+        if any("ratio_to_pibt_swap" in r for r in rows):
+            swaps.append(plotting.Panel(f"{map_name}: fraction of PIBT with swap", "agents",
+                                        "throughput / PIBT with swap's",
+                                        series("ratio_to_pibt_swap", skip=("pibt", "pibt_swap")), logx=True,
+                                        xticks=s["agents"], hline=1.0, ylim=(0, None)))
+    return plotting.line_plot(path, tops + bottoms + swaps, f"MAPD throughput, {s['steps']}-step episodes "
                                                     f"(no published per-N baselines for these maps)",
                               ncols=len(tops))

@@ -3,7 +3,8 @@
     separ eval --policy expert --map warehouse_small --agents 64 --steps 256 [--task mapd]
                [--collision stay] [--seed 0] [--episodes 1] [--json]
 
-Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`), ``random`` (uniform over the
+Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`), ``pibt_swap`` (PIBT with lacam3's
+swap operation, :mod:`experts.pibt_swap`: MAPD's yardstick, which does not gridlock), ``random`` (uniform over the
 five actions, a floor), ``lacam`` (the complete planner of :mod:`experts.lacam` as
 :class:`experts.policies.LaCAMPolicy`: in ``mapf`` one search at the first step, its plan
 executed, the search's horizon the episode; in ``lmapf`` a search to the current goals every
@@ -33,7 +34,7 @@ from separ_jax.commands.env_args import (RANGES, add_env_arguments, check_agent_
 if TYPE_CHECKING:
     from env.types import EnvConfig
 
-POLICIES = ("expert", "random", "lacam")
+POLICIES = ("expert", "random", "lacam", "pibt_swap")
 
 LACAM_ITERATIONS = 4096
 """``--policy lacam``: the search's iteration and node budget."""
@@ -56,7 +57,8 @@ def register(subparsers) -> None:
     # The policy source: a named baseline or a trained checkpoint, never both.
     source = p.add_mutually_exclusive_group()
     source.add_argument("--policy", choices=POLICIES, default=None,
-                        help="a baseline policy: expert (PIBT), random or lacam (default: expert)")
+                        help="a baseline policy: expert (PIBT), random, lacam or pibt_swap (PIBT with swap) "
+                             "(default: expert)")
     source.add_argument("--checkpoint", metavar="DIR|FILE",
                         help="a trained policy (run directory or checkpoint file): evaluated greedy and "
                              "sampled, beside the expert, on the same instances")
@@ -115,7 +117,7 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     """Rolls out a baseline policy and returns the report (see the module docstring).
 
     Args:
-      policy: ``expert``, ``random`` or ``lacam`` (mapf/lmapf). map_spec: a map spec (see ``env.map_specs.load_map``).
+      policy: ``expert``, ``random``, ``pibt_swap`` or ``lacam`` (mapf/lmapf). map_spec: a map spec (see ``env.map_specs.load_map``).
       config: the :class:`env.types.EnvConfig` of the episodes (agents N, steps T, task, ...).
       seed: PRNG seed of the instances. episodes: B episodes run in parallel.
     Raises:

@@ -8,7 +8,10 @@
 shipped. Each ``--eval`` is one evaluation of the shipped policy against PIBT on the same
 instances (:func:`separ_jax.evaluate.compare_with_expert`, seed 0); the first should be
 small: ``tests/test_pretrained.py`` reproduces it. ``--commands`` gives each stage's training
-command as it was run (recorded verbatim in the card). Writes ``NAME.msgpack``, ``NAME.json``
+command as it was run (recorded verbatim in the card). ``--after NAME`` continues a shipped
+policy's curriculum: the first run directory started from ``pretrained:NAME`` (its
+``init_from``), whose card's stages come first in the new card (their run directories need not
+exist any more). Writes ``NAME.msgpack``, ``NAME.json``
 and ``NAME.md`` into ``--out`` (default: this package directory), each atomically.
 
 The card's training facts come from the run directories themselves: the config
@@ -106,17 +109,31 @@ def markdown(card: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def earlier_stages(after: str, first_run_dir: str) -> list[dict]:
+    """The stages of the shipped card ``after`` (a pretrained name), checked to be where
+    ``first_run_dir`` started: its ``init_from`` must be ``pretrained:AFTER`` (InputError if not)."""
+    from separ_jax.pretrained.registry import card as read_card
+
+    first = stage_facts(first_run_dir)["config"].get("init_from", "")
+    if first != f"pretrained:{after}":
+        raise InputError(f"--after {after}: {first_run_dir} started from {first or 'a fresh initialisation'!r}, "
+                         f"not pretrained:{after}")
+    return list(read_card(after)["stages"])
+
+
 def ship(name: str, run_dirs: list[str], evals: list[dict], commands: list[str] | None = None,
-         out_dir: str = DIRECTORY, description: str = "") -> dict:
+         out_dir: str = DIRECTORY, description: str = "", after: str = "") -> dict:
     """Writes ``NAME.msgpack`` (the last stage's policy), ``NAME.json`` and ``NAME.md`` into
-    ``out_dir``; returns the card."""
+    ``out_dir``; returns the card. ``after``: a shipped policy whose card's stages come first
+    (:func:`earlier_stages`)."""
     from separ_jax.checkpoint import atomic_write_text
     from separ_jax.driver import save_policy
 
     commands = commands or [f"separ train --out {d}" for d in run_dirs]
     if len(commands) != len(run_dirs):
         raise InputError(f"--commands: {len(commands)} given for {len(run_dirs)} run directories")
-    stages = [{**stage_facts(d), "command": c} for d, c in zip(run_dirs, commands)]
+    before = earlier_stages(after, run_dirs[0]) if after else []
+    stages = before + [{**stage_facts(d), "command": c} for d, c in zip(run_dirs, commands)]
     policy = os.path.join(out_dir, f"{name}.msgpack")
     save_policy(policy, run_dirs[-1], {"pretrained": name})
     card = {"name": name, "description": description, "command": " && ".join(commands),
@@ -136,11 +153,13 @@ def main(argv=None) -> int:
     p.add_argument("--eval", action="append", default=[], required=True, metavar="MAP:AGENTS:STEPS:EPISODES[:TASK]")
     p.add_argument("--commands", nargs="+", help="each stage's training command, in order")
     p.add_argument("--description", default="")
+    p.add_argument("--after", default="", metavar="NAME",
+                   help="the first run started from pretrained:NAME: that card's stages come first")
     p.add_argument("--out", default=DIRECTORY)
     args = p.parse_args(argv)
     try:
         card = ship(args.name, args.run_dirs, [parse_eval(e) for e in args.eval], args.commands, args.out,
-                    args.description)
+                    args.description, args.after)
     except InputError as e:
         print(f"ship: error: {e}", file=sys.stderr)
         return 2
