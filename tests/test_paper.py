@@ -77,11 +77,13 @@ def test_throughput_rows_ratios_and_variants(throughput_result, fresh_policy):
     by = rows_by(r, map="warehouse_tiny", agents=4)
     # the smoke config trains with the shield: greedy is reported with and without it
     assert fresh_policy.config.model.shield
-    assert set(by) == {"separ_greedy", "separ_sampled", "separ_greedy_no_shield", "pibt", "rl_only"}
-    pibt = by["pibt"]["throughput"]
+    assert set(by) == {"separ_greedy", "separ_sampled", "separ_greedy_no_shield", "pibt", "pibt_swap", "rl_only"}
+    pibt, swap = by["pibt"]["throughput"], by["pibt_swap"]["throughput"]
     assert pibt > 0 and by["pibt"]["collisions"] == 0  # PIBT plans conflict-free joint actions
+    assert swap > 0 and by["pibt_swap"]["collisions"] == 0  # so does PIBT with swap
     for name, row in by.items():
         assert row["ratio_to_pibt"] == pytest.approx(row["throughput"] / pibt, rel=1e-12)
+        assert row["ratio_to_pibt_swap"] == pytest.approx(row["throughput"] / swap, rel=1e-12)
         assert row["episodes"] == 2 and row["throughput"] >= row["deliveries_per_step"] >= 0
     # the same network as an "ablation" plays the same instances: the same numbers as greedy
     assert by["rl_only"]["throughput"] == by["separ_greedy"]["throughput"]
@@ -113,9 +115,12 @@ def test_ood_normalises_by_pibt_on_the_same_instances(fresh_policy, throughput_r
     by = rows_by(r, map="warehouse_tiny", agents=4)
     (norm,) = r["normalised"]
     assert norm["separ_over_pibt"] == pytest.approx(by["separ_greedy"]["throughput"] / by["pibt"]["throughput"])
+    assert norm["separ_over_pibt_swap"] == pytest.approx(by["separ_greedy"]["throughput"] /
+                                                         by["pibt_swap"]["throughput"])
     # the same keys, the same env: the throughput experiment's numbers
     same = rows_by(throughput_result, map="warehouse_tiny", agents=4)
     assert by["pibt"]["throughput"] == same["pibt"]["throughput"]
+    assert by["pibt_swap"]["throughput"] == same["pibt_swap"]["throughput"]
     assert by["separ_greedy"]["throughput"] == same["separ_greedy"]["throughput"]
 
 
@@ -201,12 +206,14 @@ def test_the_shared_anchors_hold_the_pogema_sets(shared_maps):
 def synthetic(name: str) -> dict:
     """A small result of experiment ``name`` in its documented layout, for the plots."""
     if name == "throughput":
-        rows = [{"map": m, "agents": n, "policy": p, "throughput": t, "ratio_to_pibt": t / 0.4}
-                for m in ("a", "b") for n in (32, 64) for p, t in (("separ_greedy", 0.3), ("pibt", 0.4))]
+        rows = [{"map": m, "agents": n, "policy": p, "throughput": t, "ratio_to_pibt": t / 0.4, "ratio_to_pibt_swap": t / 0.5}
+                for m in ("a", "b") for n in (32, 64)
+                for p, t in (("separ_greedy", 0.3), ("pibt", 0.4), ("pibt_swap", 0.5))]
         return {"settings": {"maps": ["a", "b"], "agents": [32, 64], "steps": 10}, "rows": rows}
     if name == "ood":
         return {"settings": {"maps": ["h1", "h2"], "agents": [32, 64], "steps": 10}, "policy": {"trained_map": "x"},
-                "normalised": [{"map": m, "agents": n, "separ_over_pibt": 0.5} for m in ("h1", "h2") for n in (32, 64)]}
+                "normalised": [{"map": m, "agents": n, "separ_over_pibt": 0.5, "separ_over_pibt_swap": 0.4}
+                               for m in ("h1", "h2") for n in (32, 64)]}
     if name == "runtime":
         rows = [{"agents": n, "separ_ms_per_env_step": n / 10, "pibt_ms_per_env_step": n / 100,
                  "separ_with_observe_ms_per_env_step": n / 8} for n in (32, 64)]

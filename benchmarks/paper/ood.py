@@ -1,10 +1,12 @@
 """Out-of-distribution maps: a policy trained on ``warehouse_large`` on ``warehouse_huge``,
 ``warehouse_huge2`` and ``warehouse_huge3``, normalised by PIBT (the paper's Fig. "ood", which
-normalises by LaCAM2; PIBT is the planner this repository ships for MAPD).
+normalises by LaCAM2; LaCAM here plans MAPF only, so the MAPD yardsticks are PIBT and PIBT with swap).
 
-For each map and N, SePar (greedy, as trained) and PIBT play the same ``episodes`` MAPD
-instances (the keys of ``seed``); ``separ_over_pibt`` = SePar's throughput / PIBT's (goals
-reached per step, pickups and drop-offs, the environment's own metric).
+For each map and N, SePar (greedy, as trained), PIBT and PIBT with swap (:mod:`experts.pibt_swap`,
+which does not gridlock at the stations as plain PIBT does) play the same ``episodes`` MAPD
+instances (the keys of ``seed``); ``separ_over_pibt`` = SePar's throughput / PIBT's and
+``separ_over_pibt_swap`` the same against PIBT with swap (goals reached per step, pickups and
+drop-offs, the environment's own metric).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import argparse
 from typing import Callable, Optional
 
 from .common import (TrainedPolicy, add_episode_arguments, episode_settings, evaluate_on, load_trained, mapd_env,
-                     md_table, pibt_runner, ratio, separ_runner)
+                     md_table, pibt_runner, pibt_swap_runner, ratio, separ_runner)
 from . import plotting
 
 NAME = "ood"
@@ -47,9 +49,10 @@ def run(policy: TrainedPolicy, maps: list[str], agents: list[int], steps: int, e
     """The experiment (see the module docstring).
 
     Returns the JSON object: ``settings``, ``policy`` (:meth:`TrainedPolicy.describe`), ``rows``
-    (one per map x N x policy in ``separ_greedy``, ``pibt``: ``throughput`` [goals/step],
+    (one per map x N x policy in ``separ_greedy``, ``pibt``, ``pibt_swap``: ``throughput`` [goals/step],
     ``throughput_std``, ``deliveries_per_step``, ``collisions``, ``blocked_per_agent_step``,
-    ``episodes``, ``wall_s``), ``normalised`` (one per map x N: ``separ_over_pibt``), ``anchors``, ``paper``.
+    ``episodes``, ``wall_s``), ``normalised`` (one per map x N: ``separ_over_pibt``,
+    ``separ_over_pibt_swap``), ``anchors``, ``paper``.
     """
     import jax
 
@@ -59,20 +62,23 @@ def run(policy: TrainedPolicy, maps: list[str], agents: list[int], steps: int, e
         for n in agents:
             log(f"  {map_name} N={n}")
             env = mapd_env(policy, map_name, n, steps, grids)
-            results = evaluate_on(env, {"separ_greedy": separ_runner(policy, env, True), "pibt": pibt_runner(env)},
-                                  keys, log)
+            results = evaluate_on(env, {"separ_greedy": separ_runner(policy, env, True), "pibt": pibt_runner(env),
+                                        "pibt_swap": pibt_swap_runner(env)}, keys, log)
             for name, m in results.items():
                 rows.append({"map": map_name, "agents": n, "policy": name, "throughput": m["throughput"],
                              "throughput_std": m["throughput_std"], "deliveries_per_step": m["deliveries_per_step"],
                              "collisions": m["collisions"], "blocked_per_agent_step": m["blocked_per_agent_step"],
                              "episodes": m["episodes"], "wall_s": m["wall_s"]})
-            normalised.append({"map": map_name, "agents": n, "separ_over_pibt":
-                               ratio(results["separ_greedy"]["throughput"], results["pibt"]["throughput"])})
+            separ_tp = results["separ_greedy"]["throughput"]
+            normalised.append({"map": map_name, "agents": n,
+                               "separ_over_pibt": ratio(separ_tp, results["pibt"]["throughput"]),
+                               "separ_over_pibt_swap": ratio(separ_tp, results["pibt_swap"]["throughput"])})
     return {
         "experiment": NAME,
         "settings": {"maps": maps, "agents": agents, "steps": steps, "episodes": episodes, "seed": seed, "task": "mapd",
-                     "metric": "separ_over_pibt: SePar's greedy throughput / PIBT's on the same instances "
-                               "(goals reached per step, pickups and drop-offs)"},
+                     "metric": "separ_over_pibt (separ_over_pibt_swap): SePar's greedy throughput / PIBT's "
+                               "(PIBT with swap's) on the same instances (goals reached per step, pickups and "
+                               "drop-offs)"},
         "policy": policy.describe(),
         "rows": rows,
         "normalised": normalised,
@@ -85,27 +91,35 @@ def markdown(result: dict) -> str:
     """The result as Markdown: SePar / PIBT per map (rows) and N (columns), then the throughputs."""
     s, p = result["settings"], result["policy"]
     norm = {(r["map"], r["agents"]): r["separ_over_pibt"] for r in result["normalised"]}
+    norm_swap = {(r["map"], r["agents"]): r.get("separ_over_pibt_swap") for r in result["normalised"]}
     tp = {(r["map"], r["agents"], r["policy"]): r["throughput"] for r in result["rows"]}
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}%"
+    swap_tp = lambda m, n: "" if (m, n, "pibt_swap") not in tp else f" / {tp[(m, n, 'pibt_swap')]:.3f}"
     out = [f"# Out-of-distribution maps: SePar / PIBT ({s['steps']} steps, {s['episodes']} instance(s), "
            f"seed {s['seed']})", "",
            f"Policy: `{p['spec']}` (trained on {p['trained_map']}, {p['trained_agents']} agents, {p['trained_task']}).",
            "", md_table(["map"] + [f"N={n}" for n in s["agents"]],
                         [[m] + [pct(norm.get((m, n))) for n in s["agents"]] for m in s["maps"]]), "",
-           "Goals per step (SePar greedy / PIBT):", "",
+           "SePar / PIBT with swap:", "",
            md_table(["map"] + [f"N={n}" for n in s["agents"]],
-                    [[m] + [f"{tp[(m, n, 'separ_greedy')]:.3f} / {tp[(m, n, 'pibt')]:.3f}" for n in s["agents"]]
-                     for m in s["maps"]]),
+                    [[m] + [pct(norm_swap.get((m, n))) for n in s["agents"]] for m in s["maps"]]), "",
+           "Goals per step (SePar greedy / PIBT / PIBT with swap):", "",
+           md_table(["map"] + [f"N={n}" for n in s["agents"]],
+                    [[m] + [f"{tp[(m, n, 'separ_greedy')]:.3f} / {tp[(m, n, 'pibt')]:.3f}{swap_tp(m, n)}"
+                            for n in s["agents"]] for m in s["maps"]]),
            "", f"Published baselines: {result['anchors']['reason']}.", "", result["paper"], ""]
     return "\n".join(out)
 
 
 def plot(result: dict, path: str) -> Optional[str]:
-    """Grouped bars of SePar / PIBT (percent) per map, one bar per N."""
+    """Grouped bars of SePar / PIBT with swap (percent; SePar / PIBT for results without it) per
+    map, one bar per N."""
     s = result["settings"]
-    norm = {(r["map"], r["agents"]): r["separ_over_pibt"] for r in result["normalised"]}
+    swap = all(r.get("separ_over_pibt_swap") is not None for r in result["normalised"])
+    key, label = ("separ_over_pibt_swap", "PIBT with swap's") if swap else ("separ_over_pibt", "PIBT's")
+    norm = {(r["map"], r["agents"]): r.get(key) for r in result["normalised"]}
     bars = {f"N={n}": [None if norm.get((m, n)) is None else 100 * norm[(m, n)] for m in s["maps"]]
             for n in s["agents"]}
     return plotting.bar_plot(path, s["maps"], bars, f"SePar (trained on {result['policy']['trained_map']}) on unseen "
-                                                    f"maps, {s['steps']}-step MAPD", "% of PIBT's throughput",
+                                                    f"maps, {s['steps']}-step MAPD", f"% of {label} throughput",
                              hline=100.0)
