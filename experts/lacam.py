@@ -331,15 +331,21 @@ def _instance(params: EnvParams, starts: jax.Array, goals: jax.Array) -> Problem
     by_priority = jnp.argsort(-d0, stable=True).astype(jnp.int32)  # highest priority first
     rank = jnp.zeros((n,), jnp.int32).at[by_priority].set(n - 1 - jnp.arange(n, dtype=jnp.int32))
     agent_of_rank = jnp.zeros((n,), jnp.int32).at[rank].set(jnp.arange(n, dtype=jnp.int32))
-    blocked = params.obstacles.reshape(-1)
+    return Problem(dist=dist, blocked=params.obstacles.reshape(-1), starts=start_flat, goal_ids=goal_ids,
+                   goals=goal_flat, tiebreak=rank, agent_of_rank=agent_of_rank,
+                   neighbours=free_neighbours(params.obstacles))
+
+
+def free_neighbours(obstacles: jax.Array) -> jax.Array:
+    """``[H*W, 4]`` int32 flat free 4-neighbours of every cell (LEFT, RIGHT, UP, DOWN), ``NIL``
+    where the neighbour is an obstacle or off the map. ``obstacles``: ``[H, W]`` bool."""
+    h, w = obstacles.shape
     cells = jnp.arange(h * w, dtype=jnp.int32)
     deltas = jnp.asarray(ACTION_DELTAS[1:])
     rows, cols = cells[:, None] // w + deltas[None, :, 0], cells[:, None] % w + deltas[None, :, 1]
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     flat = jnp.clip(rows, 0, h - 1) * w + jnp.clip(cols, 0, w - 1)
-    neighbours = jnp.where(inside & ~blocked[flat], flat, pibt.NIL).astype(jnp.int32)
-    return Problem(dist=dist, blocked=blocked, starts=start_flat, goal_ids=goal_ids,
-                   goals=goal_flat, tiebreak=rank, agent_of_rank=agent_of_rank, neighbours=neighbours)
+    return jnp.where(inside & ~obstacles.reshape(-1)[flat], flat, pibt.NIL).astype(jnp.int32)
 
 
 # ----------------------------------------------------------------------------- batched search
@@ -406,13 +412,20 @@ def _successor(prob: Problem, cfg: jax.Array, keys: jax.Array, cand: jax.Array, 
         # ``last`` is the key taken (unique per agent) or _FAILED (the agent stays).
         taken = (keys == last[..., None]) & (last != pibt._FAILED)[..., None]
         nxt = jnp.where(last == pibt._FAILED, cfg, jnp.sum(jnp.where(taken, cand, 0), axis=-1))
+    return nxt, conflict_free(cfg, nxt, occupant)
+
+
+def conflict_free(cfg: jax.Array, nxt: jax.Array, occupant: jax.Array) -> jax.Array:
+    """``[B]`` bool: the moves ``cfg [B, N] -> nxt [B, N]`` (flat cells) have no vertex and no swap
+    conflict; ``occupant [B, H*W]`` is the agent on each cell of ``cfg`` (NIL if none)."""
+    n = cfg.shape[1]
     # Vertex conflicts: equal neighbours after a sort. Swaps: my target's occupant moves onto me.
     srt = jnp.sort(nxt, axis=1)
     vertex = jnp.any(srt[:, 1:] == srt[:, :-1], axis=1)
     j = jnp.take_along_axis(occupant, nxt, axis=1)  # [B, N] agent standing on my target now
     back = jnp.take_along_axis(nxt, jnp.maximum(j, 0), axis=1)
     swap = jnp.any((j != pibt.NIL) & (j != jnp.arange(n)[None]) & (back == cfg), axis=1)
-    return nxt, ~vertex & ~swap
+    return ~vertex & ~swap
 
 
 # ----------------------------------------------------------------------------- PIBT with swap

@@ -41,42 +41,29 @@ from env.types import ACTION_DELTAS, EnvParams, EnvState
 from experts import lacam, pibt
 
 
-def neighbours(obstacles: jax.Array) -> jax.Array:
-    """``[H*W, 4]`` int32 flat free 4-neighbours of every cell (LEFT, RIGHT, UP, DOWN), ``NIL``
-    where the neighbour is an obstacle or off the map. ``obstacles``: ``[H, W]`` bool."""
-    h, w = obstacles.shape
-    cells = jnp.arange(h * w, dtype=jnp.int32)
-    deltas = jnp.asarray(ACTION_DELTAS[1:])
-    rows, cols = cells[:, None] // w + deltas[None, :, 0], cells[:, None] % w + deltas[None, :, 1]
-    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
-    flat = jnp.clip(rows, 0, h - 1) * w + jnp.clip(cols, 0, w - 1)
-    return jnp.where(inside & ~obstacles.reshape(-1)[flat], flat, pibt.NIL).astype(jnp.int32)
-
-
 def _inputs(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState):
-    """The swap search's inputs for one environment, each with a leading batch axis of 1."""
+    """``(prob, keys [1, N, 5], cand [1, N, 5], here [1, N], occupant [1, H*W], order [1, N], W)``:
+    the swap search's inputs for one environment; keys, here, occupant and order are plain PIBT's
+    own search inputs (:func:`experts.pibt._search_inputs`), so its fallback plan reuses them."""
     if params.distances is None:
         raise ValueError("pibt_swap needs the distance tables: build the Environment with distances=True")
-    g, h, w = params.distances.shape
-    hw = h * w
-    here = (state.positions[:, 0] * w + state.positions[:, 1]).astype(jnp.int32)  # [N]
-    occupant = pibt._occupant(params, state)
-    keys = pibt.candidate_keys(params, state, "path")  # [N, 5]
+    (keys, here, occupant, order), w = pibt._search_inputs(params, state, expert_state, "path")
+    g, h, _ = params.distances.shape
     deltas = jnp.asarray(ACTION_DELTAS)  # [5, 2]
     rows = jnp.clip(state.positions[:, None, 0] + deltas[None, :, 0], 0, h - 1)
     cols = jnp.clip(state.positions[:, None, 1] + deltas[None, :, 1], 0, w - 1)
     cand = (rows * w + cols).astype(jnp.int32)  # [N, 5]; off-map moves have INVALID_KEY
-    order = pibt.priority_order(params, state, expert_state)
     has_goal = state.goals >= 0
     goal_ids = jnp.where(has_goal, state.goals, g).astype(jnp.int32)  # g: the all-zero table
     cells = params.goal_cells[jnp.maximum(state.goals, 0)]
     goals = jnp.where(has_goal, cells[:, 0] * w + cells[:, 1], pibt.NIL).astype(jnp.int32)
-    dist = jnp.concatenate([params.distances.reshape(-1).astype(jnp.int32), jnp.zeros((hw,), jnp.int32)])
-    n = here.shape[0]
-    prob = lacam.Problem(dist=dist[None], blocked=params.obstacles.reshape(1, -1), starts=here[None],
+    dist = jnp.concatenate([params.distances.reshape(-1).astype(jnp.int32), jnp.zeros((h * w,), jnp.int32)])
+    n = state.positions.shape[0]
+    prob = lacam.Problem(dist=dist[None], blocked=params.obstacles.reshape(1, -1), starts=here,
                          goal_ids=goal_ids[None], goals=goals[None], tiebreak=jnp.zeros((1, n), jnp.int32),
-                         agent_of_rank=jnp.zeros((1, n), jnp.int32), neighbours=neighbours(params.obstacles)[None])
-    return prob, keys[None], cand[None], here[None], occupant[None], order[None]
+                         agent_of_rank=jnp.zeros((1, n), jnp.int32),
+                         neighbours=lacam.free_neighbours(params.obstacles)[None])
+    return prob, keys, cand[None], here, occupant, order, w
 
 
 def partners(prob, keys, cand, here, occupant) -> tuple[jax.Array, jax.Array]:
@@ -91,21 +78,15 @@ def partners(prob, keys, cand, here, occupant) -> tuple[jax.Array, jax.Array]:
 
 
 def _search(prob, keys, cand, here, occupant, order) -> tuple[jax.Array, jax.Array]:
-    partners_ = partners(prob, keys, cand, here, occupant)
     fixed = jnp.full(here.shape, pibt.NIL, jnp.int32)
-    nxt = lacam.swap_search(keys, cand, here, occupant, order, fixed, partners_)[0]
-    srt = jnp.sort(nxt)
-    vertex = jnp.any(srt[1:] == srt[:-1])
-    j = occupant[0][nxt]  # the agent standing on my target now
-    n = nxt.shape[0]
-    swapped = jnp.any((j != pibt.NIL) & (j != jnp.arange(n)) & (nxt[jnp.maximum(j, 0)] == here[0]))
-    return nxt, ~vertex & ~swapped
+    nxt = lacam.swap_search(keys, cand, here, occupant, order, fixed, partners(prob, keys, cand, here, occupant))
+    return nxt[0], lacam.conflict_free(here, nxt, occupant)[0]
 
 
 def next_cells(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState) -> tuple[jax.Array, jax.Array]:
     """The swap search's plan for one environment: ``(next flat cells [N] int32, ok [] bool)``,
     ``ok`` False where the plan has a vertex or swap conflict (:func:`plan` then uses plain PIBT)."""
-    return _search(*_inputs(params, state, expert_state))
+    return _search(*_inputs(params, state, expert_state)[:-1])
 
 
 def plan(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState) -> tuple[jax.Array, pibt.PIBTState]:
@@ -118,10 +99,10 @@ def plan(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState) -> tu
     Returns:
       ``(actions [N] int32 in the env encoding, expert_state)`` (unchanged, as :func:`experts.pibt.plan`).
     """
-    inputs = _inputs(params, state, expert_state)
-    nxt, ok = _search(*inputs)
-    keys, cand = inputs[1][0], inputs[2][0]
-    hit = (cand == nxt[:, None]) & (keys != pibt.INVALID_KEY)  # [N, 5]; staying is action 0
+    prob, keys, cand, here, occupant, order, w = _inputs(params, state, expert_state)
+    nxt, ok = _search(prob, keys, cand, here, occupant, order)
+    hit = (cand[0] == nxt[:, None]) & (keys[0] != pibt.INVALID_KEY)  # [N, 5]; staying is action 0
     actions = jnp.argmax(hit, axis=1).astype(jnp.int32)
-    fallback, _ = pibt.plan(params, state, expert_state)
+    last, _ = pibt._search(keys, here, occupant, order, jnp.int32(w))  # plain PIBT, same inputs
+    fallback = pibt._actions_of(last[0], state, "path")
     return jnp.where(ok, actions, fallback), expert_state

@@ -90,7 +90,7 @@ class SeparPolicy:
       labels: compute the expert's action on every state (``extras["expert_actions"]``).
       expert: whose actions the labels are: ``pibt`` (:mod:`experts.pibt`) or ``pibt_swap``
         (PIBT with swap, :mod:`experts.pibt_swap`; ``loss.expert = pibt_swap``). The decoding
-        order ``commit`` and the Jacobi guess stay plain PIBT's either way.
+        order ``commit`` stays plain PIBT's either way; Jacobi decoding starts from the labels.
     """
 
     model: SeparModel

@@ -69,13 +69,20 @@ class _SwapPIBT(ReferencePIBT):
     def _d(self, i, v):
         return int(self.distances[self.goals[i], v[0], v[1]])
 
+    def _goal_cell(self, a):
+        """Agent a's goal cell (a subclass may give agents without a goal None)."""
+        return tuple(int(x) for x in self.goal_cells[self.goals[a]])
+
+    def _may_partner(self, i: int, j: int) -> bool:
+        """Whether j may be i's swap partner at all (lacam3: always; a subclass may refuse pairs)."""
+        return True
+
     def _excluded(self, u, vp) -> bool:
         """Not a cell to pull into: the pusher's cell, or a dead end held by an agent on its goal."""
         if u == vp:
             return True
         a = self.occupied_now.get(u)
-        return (len(self._nbrs(u)) == 1 and a is not None
-                and tuple(int(x) for x in self.goal_cells[self.goals[a]]) == u)
+        return len(self._nbrs(u)) == 1 and a is not None and self._goal_cell(a) == u
 
     def _step(self, vp, vq):
         """(free pull cells around vq, the last of them) as lacam3 counts them."""
@@ -113,14 +120,14 @@ class _SwapPIBT(ReferencePIBT):
             return None
         j = self.occupied_now.get(first)
         if j is not None and self.q_to[j] is None and self.swap_required(i, j, here, self.pos[j]) \
-                and self.swap_possible(self.pos[j], here):
+                and self.swap_possible(self.pos[j], here) and self._may_partner(i, j):
             return j
         for u in self._nbrs(here):
             k = self.occupied_now.get(u)
             if k is None or first == self.pos[k]:
                 continue
             if self.swap_required(k, i, here, first) and self.swap_possible(first, here):
-                return k
+                return k if self._may_partner(i, k) else None
         return None
 
     def func_pibt(self, i: int) -> bool:
@@ -140,6 +147,7 @@ class _SwapPIBT(ReferencePIBT):
                 continue
             if k == 0 and swap is not None and self.q_to[swap] is None and self.pos[i] not in self.occupied_nxt:
                 self.q_to[swap] = self.pos[i]
+                self.act[swap] = _DELTAS.index((self.pos[i][0] - self.pos[swap][0], self.pos[i][1] - self.pos[swap][1]))
                 self.occupied_nxt[self.pos[i]] = swap
             return True
         self.q_to[i], self.act[i] = self.pos[i], _NOOP

@@ -19,7 +19,7 @@ from env.environment import Environment, Instance
 from env.map_specs import load_map
 from env.maps import make_map
 from env.rollout import make_evaluation
-from env.types import ACTION_DELTAS, EnvConfig
+from env.types import EnvConfig
 from experts import lacam, pibt, pibt_swap
 from experts.batching import stack_params
 from experts.policies import PIBTPolicy, PIBTSwapPolicy, baseline_policy
@@ -28,54 +28,24 @@ from test_pibt import _hypothesis_envs, assert_conflict_free, planner_params, ra
 
 
 class _GoalFreeSwapPIBT(_SwapPIBT):
-    """The reference with this module's rule for agents without a goal (MAPD's idle agents):
-    their distance is 0 everywhere (no swap is ever required for them) and they hold no goal."""
+    """The reference with this module's two rules: an agent without a goal (MAPD's idle agents)
+    has distance 0 everywhere (no swap is ever required for it) and holds no goal cell; a partner
+    heading for i's own goal cell is no partner."""
 
     def _d(self, i, v):
         return 0 if self.goals[i] < 0 else super()._d(i, v)
 
-    def _excluded(self, u, vp) -> bool:
-        if u == vp:
-            return True
-        a = self.occupied_now.get(u)
-        return (len(self._nbrs(u)) == 1 and a is not None and self.goals[a] >= 0
-                and tuple(int(x) for x in self.goal_cells[self.goals[a]]) == u)
+    def _goal_cell(self, a):
+        return None if self.goals[a] < 0 else super()._goal_cell(a)
 
-    def _goal_cell(self, i):
-        return None if self.goals[i] < 0 else tuple(int(x) for x in self.goal_cells[self.goals[i]])
-
-    def swap_agent(self, i: int, first):
-        """lacam3's choice, except that a partner heading for i's own goal cell is no partner."""
-        here = self.pos[i]
-        if first == here:
-            return None
-        j = self.occupied_now.get(first)
-        if j is not None and self.q_to[j] is None and self.swap_required(i, j, here, self.pos[j]) \
-                and self.swap_possible(self.pos[j], here) and self._goal_cell(j) != self._goal_cell(i):
-            return j
-        for u in self._nbrs(here):
-            k = self.occupied_now.get(u)
-            if k is None or first == self.pos[k]:
-                continue
-            if self.swap_required(k, i, here, first) and self.swap_possible(first, here):
-                return None if self._goal_cell(k) == self._goal_cell(i) else k
-        return None
-
-    def plan(self, state, expert_state) -> np.ndarray:
-        """The joint action ``[N]`` int32 from the planned cells (a pulled agent has no ``act``)."""
-        self._load(state.positions, state.goals, state.phases, state.steps_since_goal, np.asarray(state.time),
-                   expert_state.tiebreak)
-        for i in sorted(range(self.n), key=self.priority, reverse=True):  # ReferencePIBT.step's loop
-            if self.q_to[i] is None:
-                self.func_pibt(i)
-        delta = np.asarray(self.q_to) - np.asarray(self.pos)
-        return np.asarray([ACTION_DELTAS.tolist().index(d.tolist()) for d in delta], np.int32)
+    def _may_partner(self, i: int, j: int) -> bool:
+        return self._goal_cell(j) != self._goal_cell(i)
 
 
 @functools.lru_cache(maxsize=None)
 def _batched():
     def both(params, state, expert):
-        cells, ok = pibt_swap.next_cells(params, state, expert)
+        _, ok = pibt_swap.next_cells(params, state, expert)
         actions, _ = pibt_swap.plan(params, state, expert)
         plain, _ = pibt.plan(params, state, expert)
         partners = lacam.swap_partners(*_partner_inputs(params, state, expert))
@@ -85,7 +55,7 @@ def _batched():
 
 
 def _partner_inputs(params, state, expert):
-    prob, keys, cand, here, occupant, _ = pibt_swap._inputs(params, state, expert)
+    prob, keys, cand, here, occupant, _, _ = pibt_swap._inputs(params, state, expert)
     return prob, here, keys, cand, occupant
 
 

@@ -21,7 +21,8 @@ For each map and each N, on the same ``episodes`` instances (the keys of ``seed`
 The metric is the environment's own ``throughput``: goals reached per step, pickups and drop-offs
 both counting (as ``separ eval`` and :func:`separ_jax.evaluate.compare_with_expert` report it);
 ``deliveries_per_step`` beside it. Each row's ``ratio_to_pibt`` = its throughput / PIBT's on the
-same map, N and instances, ``ratio_to_pibt_swap`` the same against PIBT with swap. Episodes: 2,000 steps by default (``--steps 20000`` as the paper).
+same map, N and instances, ``ratio_to_pibt_swap`` the same against PIBT with swap. Episodes:
+2,000 steps by default (``--steps 20000`` as the paper).
 """
 
 from __future__ import annotations

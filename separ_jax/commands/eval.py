@@ -4,8 +4,8 @@
                [--collision stay] [--seed 0] [--episodes 1] [--json]
 
 Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`), ``pibt_swap`` (PIBT with lacam3's
-swap operation, :mod:`experts.pibt_swap`: MAPD's yardstick, which does not gridlock), ``random`` (uniform over the
-five actions, a floor), ``lacam`` (the complete planner of :mod:`experts.lacam` as
+swap operation, :mod:`experts.pibt_swap`: MAPD's yardstick, which does not gridlock), ``random``
+(uniform over the five actions, a floor), ``lacam`` (the complete planner of :mod:`experts.lacam` as
 :class:`experts.policies.LaCAMPolicy`: in ``mapf`` one search at the first step, its plan
 executed, the search's horizon the episode; in ``lmapf`` a search to the current goals every
 :data:`LACAM_REPLAN_EVERY` steps, its first steps executed; PIBT wherever no plan was found within
