@@ -101,6 +101,35 @@ def test_throughput_reports_missing_ablations(throughput_result):
     assert "| N | separ_greedy |" in md and "follower" in md
 
 
+def test_ablation_specs_default_to_the_shipped_ones_and_take_per_map_overrides(monkeypatch):
+    from separ_jax.pretrained import registry
+
+    maps = ["warehouse_small", "warehouse_large"]
+    monkeypatch.setattr(registry, "available", lambda: ["mazes", "warehouse_small_rl_only", "warehouse_large_bc_only"])
+    specs = throughput.ablation_specs([], maps)
+    assert specs == {"rl_only": {"warehouse_small": "pretrained:warehouse_small_rl_only"},
+                     "bc_only": {"warehouse_large": "pretrained:warehouse_large_bc_only"}}
+    specs = throughput.ablation_specs(["rl_only=warehouse_large=runs/a", "mine=runs/b=c"], maps)
+    assert specs["rl_only"] == {"warehouse_small": "pretrained:warehouse_small_rl_only",
+                                "warehouse_large": "runs/a"}
+    # a value whose head is not a map is a spec for every map ('=' may be part of a path)
+    assert specs["mine"] == {"warehouse_small": "runs/b=c", "warehouse_large": "runs/b=c"}
+    monkeypatch.setattr(registry, "available", lambda: [])
+    assert throughput.ablation_specs([], maps) == {}
+    with pytest.raises(common.InputError, match="--policy"):
+        throughput.ablation_specs(["rl_only=warehouse_small="], maps)
+
+
+def test_an_ablation_given_for_another_map_only_gets_no_rows(fresh_policy):
+    r = throughput.run({"warehouse_tiny": fresh_policy}, ["warehouse_tiny"], [4], 4, 1, sampled=False,
+                       other_shield=False, ablations={"bc_only": {"warehouse_tiny": fresh_policy}, "rl_only": {"warehouse_small": fresh_policy}})
+    assert set(rows_by(r, map="warehouse_tiny", agents=4)) == {"bc_only", "separ_greedy", "pibt", "pibt_swap"}
+    assert "rl_only" not in rows_by(r, map="warehouse_tiny", agents=4)
+    assert r["ablations"]["rl_only"]["available"] is False
+    assert set(r["ablations"]["bc_only"]["maps"]) == {"warehouse_tiny"}
+    assert "warehouse_tiny: `fresh`" in throughput.markdown(r)
+
+
 def test_a_policy_without_the_shield_is_also_reported_with_it(fresh_policy):
     name, other = throughput.shield_variant(fresh_policy.with_shield(False))
     assert name == "separ_greedy_shield" and other.config.model.shield

@@ -89,17 +89,33 @@ def test_an_unknown_pretrained_name_is_one_line(capsys):
 CARD_KEYS = {"name", "command", "config", "seed", "agent_steps", "wall_s", "machine", "results"}
 
 
-@pytest.mark.parametrize("name", pretrained.available())
-def test_shipped_policy_card_and_first_result(name):
-    """Each shipped policy loads by name and reproduces its card's first (small) result."""
-    from env.map_specs import load_map
-    from separ_jax.evaluate import compare_with_expert
-
+def _card_and_policy(name):
+    """The card of shipped policy ``name`` and its network, checked to be the card's model."""
     card = pretrained.card(name)
     assert CARD_KEYS <= set(card) and card["name"] == name
     config, params = load_policy(f"pretrained:{name}")
     assert resolve_config("demo", None, [f"{k}={v}" for k, v in card["config"].items()
                                          if k not in ("init_from",)]).model == config.model
+    return card, config, params
+
+
+@pytest.mark.parametrize("name", pretrained.available())
+def test_shipped_policy_loads_and_matches_its_card(name):
+    card, config, _ = _card_and_policy(name)
+    assert card["results"] and card["stages"][-1]["config"] == card["config"]
+    assert config.env.num_agents == card["config"]["env.num_agents"]
+
+
+# The promised policies reproduce their first result in the default suite; the ablations'
+# (benchmarks.paper throughput's pretrained:MAP_NAME rows) with the slow tests.
+@pytest.mark.parametrize("name", [n if n in pretrained.NAMES else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in pretrained.available()])
+def test_shipped_policy_card_and_first_result(name):
+    """Each shipped policy loads by name and reproduces its card's first (small) result."""
+    from env.map_specs import load_map
+    from separ_jax.evaluate import compare_with_expert
+
+    card, config, params = _card_and_policy(name)
     small = card["results"][0]
     report = compare_with_expert(config, params, grid_map=load_map(small["map"]), agents=small["agents"],
                                  steps=small["steps"], episodes=small["episodes"], seed=small["seed"],

@@ -14,9 +14,12 @@ For each map and each N, on the same ``episodes`` instances (the keys of ``seed`
   gridlocks in long MAPD episodes on these maps (the border stations are dead ends an agent can
   leave only through the next agent's cell), so PIBT's throughput over 2,000 steps is mostly
   that of its first few hundred; PIBT with swap keeps delivering and is the stronger yardstick;
-* ablations (``--policy NAME=SPEC``, greedy): ``rl_only``, ``bc_only``, ``follower`` (SePar-
-  Follower) and any other name given; a known ablation without a checkpoint is reported as
-  ``{"available": false, "reason": ...}``.
+* ablations (greedy, as trained): ``rl_only``, ``bc_only``, ``follower`` (SePar-Follower) and
+  any other name given by ``--policy NAME=SPEC`` (every map) or ``--policy NAME=MAP=SPEC`` (one
+  map). Without a flag, ablation NAME on map MAP is the shipped ``pretrained:MAP_NAME`` where
+  there is one (:mod:`separ_jax.pretrained`: trained like the map's SePar policy, minus the
+  ingredient the ablation removes); a known ablation with no checkpoint on any map is reported
+  as ``{"available": false, "reason": ...}``, and a map without one gets no row for it.
 
 The metric is the environment's own ``throughput``: goals reached per step, pickups and drop-offs
 both counting (as ``separ eval`` and :func:`separ_jax.evaluate.compare_with_expert` report it);
@@ -30,9 +33,11 @@ from __future__ import annotations
 import argparse
 from typing import Callable, Optional
 
+from env.errors import InputError
+
 from .common import (TrainedPolicy, add_episode_arguments, checkpoint_specs, episode_settings, evaluate_on,
                      load_trained, mapd_env, md_table, named_specs, pibt_runner, pibt_swap_runner, ratio,
-                     separ_runner)
+                     separ_runner, split_assignment)
 from . import plotting
 
 NAME = "throughput"
@@ -61,19 +66,39 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the trained policy: a run directory, a checkpoint or policy file, or pretrained:NAME; "
                         "MAP=SPEC for one map (default: pretrained:MAP for the two paper maps, "
                         "pretrained:warehouse_large for any other)")
-    p.add_argument("--policy", action="append", default=[], metavar="NAME=SPEC",
-                   help="an ablation checkpoint, evaluated greedy on every map: rl_only, bc_only, follower "
-                        "(SePar-Follower) or any other name (repeatable)")
+    p.add_argument("--policy", action="append", default=[], metavar="NAME=[MAP=]SPEC",
+                   help="an ablation checkpoint, evaluated greedy on every map (or on MAP): rl_only, bc_only, "
+                        "follower (SePar-Follower) or any other name (repeatable; default: the shipped "
+                        "pretrained:MAP_NAME of each known ablation, where there is one)")
     p.add_argument("--no-sampled", action="store_true", help="skip the sampled policy")
+    p.add_argument("--no-shield-variant", action="store_true",
+                   help="skip greedy with the shield switched the other way (without it a policy trained with the "
+                        "shield collides almost every move: benchmarks/RESULTS.md)")
 
 
 def settings(args: argparse.Namespace) -> dict:
     """The run's settings from the flags (``--quick`` defaults where a flag is absent), checked."""
-    s = {**episode_settings(args, FULL, QUICK), "sampled": not args.no_sampled}
+    s = {**episode_settings(args, FULL, QUICK), "sampled": not args.no_sampled,
+         "other_shield": not args.no_shield_variant}
     defaults = {m: DEFAULT_CHECKPOINTS.get(m, "pretrained:warehouse_large") for m in s["maps"]}
     s["checkpoints"] = checkpoint_specs(args.checkpoint, s["maps"], defaults)
-    s["ablations"] = named_specs(args.policy)
+    s["ablations"] = ablation_specs(args.policy, s["maps"])
     return s
+
+
+def ablation_specs(values: list[str], maps: list[str]) -> dict[str, dict[str, str]]:
+    """``{name: {map: spec}}`` of the ablations: the shipped ``pretrained:MAP_NAME`` of each
+    known ablation (where shipped), then the ``--policy NAME=[MAP=]SPEC`` values over them."""
+    from separ_jax.pretrained.registry import available
+
+    shipped = set(available())
+    specs = {name: {m: f"pretrained:{m}_{name}" for m in maps if f"{m}_{name}" in shipped} for name in ABLATIONS}
+    for name, value in named_specs(values).items():
+        target, spec = split_assignment(value, maps)
+        if not spec:
+            raise InputError(f"--policy {name}={value}: empty checkpoint spec")
+        specs.setdefault(name, {}).update({t: spec for t in ([target] if target else maps)})
+    return {name: per_map for name, per_map in specs.items() if per_map}
 
 
 def execute(args: argparse.Namespace, log: Callable = lambda *_: None) -> dict:
@@ -81,9 +106,10 @@ def execute(args: argparse.Namespace, log: Callable = lambda *_: None) -> dict:
     s = settings(args)
     cache: dict = {}
     policies = {m: load_trained(spec, "--checkpoint", cache) for m, spec in s["checkpoints"].items()}
-    ablations = {name: load_trained(spec, f"--policy {name}", cache) for name, spec in s["ablations"].items()}
+    ablations = {name: {m: load_trained(spec, f"--policy {name}", cache) for m, spec in per_map.items()}
+                 for name, per_map in s["ablations"].items()}
     return run(policies, s["maps"], s["agents"], s["steps"], s["episodes"], s["seed"], ablations,
-               sampled=s["sampled"], log=log)
+               sampled=s["sampled"], other_shield=s["other_shield"], log=log)
 
 
 def shield_variant(policy: TrainedPolicy) -> tuple[str, TrainedPolicy]:
@@ -95,19 +121,22 @@ def shield_variant(policy: TrainedPolicy) -> tuple[str, TrainedPolicy]:
 
 def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], steps: int, episodes: int,
         seed: int = 0, ablations: Optional[dict[str, TrainedPolicy]] = None, sampled: bool = True,
-        log: Callable = lambda *_: None) -> dict:
+        other_shield: bool = True, log: Callable = lambda *_: None) -> dict:
     """The experiment (see the module docstring).
 
     Args:
       policies: the trained policy of each map (``{map: TrainedPolicy}``).
       maps: map specs (:func:`env.map_specs.load_map`); agents: the N; steps: T per episode;
       episodes: B instances per (map, N), the keys ``split(PRNGKey(seed), B)``.
-      ablations: ``{name: TrainedPolicy}`` evaluated greedy on every map.
+      ablations: ``{name: TrainedPolicy}`` (evaluated greedy on every map) or
+        ``{name: {map: TrainedPolicy}}`` (on those maps only).
       sampled: also run the sampled policy.
+      other_shield: also run greedy with the shield the other way (:func:`shield_variant`).
     Returns:
       the JSON object: ``settings``, ``policies`` (per map, :meth:`TrainedPolicy.describe`),
       ``variants`` (per map: variant name -> what it is), ``ablations`` (name ->
-      ``{"available": true, ...}`` or ``{"available": false, "reason"}``), ``rows`` (one per
+      ``{"available": true, "maps": {map: description}, ...the first map's description}`` or
+      ``{"available": false, "reason"}``), ``rows`` (one per
       map x N x policy: ``map, agents, policy, throughput`` [goals/step], ``throughput_std``,
       ``deliveries_per_step``, ``collisions`` [blocked moves per episode],
       ``blocked_per_agent_step``, ``episodes``, ``wall_s`` [s, compile included],
@@ -115,7 +144,8 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
     """
     import jax
 
-    ablations = ablations or {}
+    ablations = {name: {m: p for m, p in (a.items() if isinstance(a, dict) else ((m, a) for m in maps)) if m in maps}
+                 for name, a in (ablations or {}).items()}
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     rows, variants, grids = [], {}, {}
     for map_name in maps:
@@ -124,10 +154,11 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
         variants[map_name] = {
             "separ_greedy": f"greedy, as trained (shield {'on' if policy.config.model.shield else 'off'})",
             **({"separ_sampled": "sampled actions, as trained"} if sampled else {}),
-            shield_name: f"greedy, shield {'off' if policy.config.model.shield else 'on'}",
+            **({shield_name: f"greedy, shield {'off' if policy.config.model.shield else 'on'}"}
+               if other_shield else {}),
             "pibt": "the PIBT expert",
             "pibt_swap": "PIBT with swap (experts/pibt_swap.py)",
-            **{name: f"ablation {name}, greedy as trained" for name in ablations},
+            **{name: f"ablation {name}, greedy as trained" for name, a in ablations.items() if map_name in a},
         }
         for n in agents:
             log(f"  {map_name} N={n}")
@@ -135,9 +166,11 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
             runs = {"separ_greedy": separ_runner(policy, env, True)}
             if sampled:
                 runs["separ_sampled"] = separ_runner(policy, env, False)
-            runs[shield_name] = separ_runner(shielded, env, True)
-            for name, ablation in ablations.items():
-                runs[name] = separ_runner(ablation, env, True)  # the same env: the same instances
+            if other_shield:
+                runs[shield_name] = separ_runner(shielded, env, True)
+            for name, per_map in ablations.items():
+                if map_name in per_map:  # the same env: the same instances
+                    runs[name] = separ_runner(per_map[map_name], env, True)
             runs["pibt"] = pibt_runner(env)
             runs["pibt_swap"] = pibt_swap_runner(env)
             results = evaluate_on(env, runs, keys, log)
@@ -149,7 +182,9 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
                              "episodes": m["episodes"], "wall_s": m["wall_s"],
                              "ratio_to_pibt": ratio(m["throughput"], pibt_tp),
                              "ratio_to_pibt_swap": ratio(m["throughput"], swap_tp)})
-    ablation_report = {name: {"available": True, **p.describe()} for name, p in ablations.items()}
+    ablation_report = {name: {"available": True, **next(iter(per_map.values())).describe(),
+                              "maps": {m: p.describe() for m, p in per_map.items()}}
+                       for name, per_map in ablations.items() if per_map}
     for name, reason in ABLATIONS.items():
         ablation_report.setdefault(name, {"available": False, "reason": reason})
     return {
@@ -205,7 +240,12 @@ def markdown(result: dict) -> str:
                 "Cells: goals per step (percent of PIBT's / of PIBT with swap's on the same instances).", ""]
     out += ["## Ablations", ""]
     for name, a in result["ablations"].items():
-        out.append(f"- `{name}`: " + (f"`{a['spec']}`" if a["available"] else f"not available: {a['reason']}"))
+        if not a["available"]:
+            out.append(f"- `{name}`: not available: {a['reason']}")
+            continue
+        out.append(f"- `{name}`: " + "; ".join(
+            f"{m}: `{d['spec']}` (trained on {d['trained_map']}, {d['trained_agents']} agents, {d['iterations']} "
+            f"iterations in its last stage)" for m, d in a.get("maps", {"": a}).items()))
     out += ["", f"Published baselines: {result['anchors']['reason']}.", "", result["paper"], ""]
     return "\n".join(out)
 
