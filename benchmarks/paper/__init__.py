@@ -5,8 +5,10 @@
 ``NAME`` is one of
 
 * ``throughput`` (:mod:`.throughput`): MAPD throughput vs agents (32-512) on warehouse_small and
-  warehouse_large; SePar greedy, sampled, with the decoding shield the other way, PIBT,
-  ablations (``--policy NAME=SPEC``); SePar / PIBT ratios. The paper's Fig. mapd_results a, b.
+  warehouse_large; SePar greedy, sampled, with the decoding shield the other way, PIBT, PIBT
+  with swap, the ablations RL-only, BC-only and SePar-Follower (the shipped
+  ``pretrained:MAP_rl_only`` / ``_bc_only`` / ``_follower``, or ``--policy NAME=[MAP=]SPEC``);
+  ratios to PIBT and to PIBT with swap. The paper's Fig. mapd_results a, b.
 * ``runtime`` (:mod:`.runtime`): per-step decision time vs agents, SePar and PIBT in one run, the
   fitted exponent. Fig. mapd_results c.
 * ``ood`` (:mod:`.ood`): warehouse_huge, huge2, huge3, SePar normalised by PIBT on the same
