@@ -119,9 +119,15 @@ def shield_variant(policy: TrainedPolicy) -> tuple[str, TrainedPolicy]:
     return "separ_greedy_shield", policy.with_shield(True)
 
 
+def _ablations_per_map(ablations: dict, maps: list[str]) -> dict[str, dict[str, TrainedPolicy]]:
+    """``{name: {map: policy}}`` restricted to ``maps``; a bare policy stands for every map."""
+    per_map = {name: a if isinstance(a, dict) else dict.fromkeys(maps, a) for name, a in ablations.items()}
+    return {name: {m: p for m, p in a.items() if m in maps} for name, a in per_map.items()}
+
+
 def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], steps: int, episodes: int,
-        seed: int = 0, ablations: Optional[dict[str, TrainedPolicy]] = None, sampled: bool = True,
-        other_shield: bool = True, log: Callable = lambda *_: None) -> dict:
+        seed: int = 0, ablations: Optional[dict[str, TrainedPolicy | dict[str, TrainedPolicy]]] = None,
+        sampled: bool = True, other_shield: bool = True, log: Callable = lambda *_: None) -> dict:
     """The experiment (see the module docstring).
 
     Args:
@@ -144,8 +150,7 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
     """
     import jax
 
-    ablations = {name: {m: p for m, p in (a.items() if isinstance(a, dict) else ((m, a) for m in maps)) if m in maps}
-                 for name, a in (ablations or {}).items()}
+    ablations = _ablations_per_map(ablations or {}, maps)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     rows, variants, grids = [], {}, {}
     for map_name in maps:
@@ -245,7 +250,7 @@ def markdown(result: dict) -> str:
             continue
         out.append(f"- `{name}`: " + "; ".join(
             f"{m}: `{d['spec']}` (trained on {d['trained_map']}, {d['trained_agents']} agents, {d['iterations']} "
-            f"iterations in its last stage)" for m, d in a.get("maps", {"": a}).items()))
+            f"iterations in its last stage)" for m, d in a["maps"].items()))
     out += ["", f"Published baselines: {result['anchors']['reason']}.", "", result["paper"], ""]
     return "\n".join(out)
 
