@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 
 def _time(fn, args, repeats: int, budget_s: float) -> tuple[float, float, int, object]:
@@ -149,5 +148,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     sys.exit(main())

@@ -32,12 +32,11 @@ import statistics
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 DEFAULT_MAPS = REPO.parent / "shared" / "maps" / "warehouse" / "maps.yaml"
 
 

@@ -42,17 +42,10 @@ import argparse
 import dataclasses
 import json
 import os
-import pathlib
 import sys
 import time
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-try:
-    from benchmarks.machine_info import describe, machine
-except ImportError:  # run as a script (benchmarks/ itself is on sys.path)
-    from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 import numpy as np
 

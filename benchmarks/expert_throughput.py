@@ -4,14 +4,15 @@ Setting: MAPD on the warehouse presets (default ``warehouse_small`` and ``wareho
 the seeded order stream with an unlimited backlog (a free agent always takes an order), the
 ``stay`` collision rule, random starts, for 32..512 agents.
 
-Ours: ``jax.jit`` of one ``lax.scan`` over ``--steps`` steps of ``vmap(env.step ∘ pibt.plan)``
-over B environments (``experts.rollout.baseline_rollout`` on :mod:`env.rollout`); the compile is excluded, the figure is
-the fastest of ``--repeats`` timed calls (the machine is shared: the minimum is the least
-disturbed). "ours step" = rollout time / (steps × B): planning plus the env step. "ours plan" =
-the planner alone: one jitted ``vmap(pibt.plan)`` call over the B envs for each of 16 states
-sampled evenly from the same rollout, total time / (16 × B).
+Ours: ``--steps`` steps of ``vmap(env.step ∘ pibt.plan)`` over B environments, run by
+:func:`env.rollout.make_evaluation` with the registry's ``pibt`` (one jitted ``lax.scan`` per chunk
+of at most 1,024 steps); the compile is excluded, the figure is the fastest of ``--repeats`` timed
+calls (the machine is shared: the minimum is the least disturbed). "ours step" = rollout time /
+(steps × B): planning plus the env step. "ours plan" = the planner alone: one jitted
+``vmap(pibt.plan)`` call over the B envs for each of 16 states sampled evenly from the same
+rollout, total time / (16 × B).
 
-Reference: ``tests/pibt_reference.py`` (plain recursive Python/numpy PIBT, the one the tests pin
+Reference: :mod:`experts.reference.pibt` (plain recursive Python/numpy PIBT, the one the tests pin
 the JAX planner to) driving a single environment of the same episode as ours' env 0, for
 ``--ref-steps`` steps; the env step is the same jitted JAX step. Reported: its planning time
 per step alone ("ref plan") and per step with the env step and host transfers ("ref loop").
@@ -30,37 +31,38 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pathlib
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 import numpy as np
-
-REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))  # the numpy reference lives beside the tests that pin it
 
 
 def ours(env, batch: int, steps: int, repeats: int, seed: int, samples: int = 16) -> dict:
     import jax
 
+    from env.rollout import make_evaluation
     from experts import pibt
-    from experts.rollout import baseline_rollout
+    from experts.registry import make_policy
 
-    run = baseline_rollout(env, steps, policy="pibt", sample_every=max(1, steps // samples))
+    every = max(1, steps // samples)
+    if steps % every:
+        raise ValueError(f"sample_every={every} must divide steps={steps}")
+    # Every step's state and expert state are kept; the planner is timed on every k-th below.
+    run_episode = make_evaluation(env, make_policy("pibt", env), steps, emit=lambda s: (s.state, s.policy_state))
+    run = lambda params, keys: run_episode(None, params, None, keys)
     keys = jax.random.split(jax.random.key(seed), batch)
     t0 = time.perf_counter()
-    out = jax.block_until_ready(run(env.params, keys))
+    metrics, _, (states, experts) = jax.block_until_ready(run(env.params, keys))
     compile_s = time.perf_counter() - t0
     t = _best(lambda: run(env.params, keys), repeats)
 
     # The planner alone, on states sampled from the rollout: one jitted vmap(plan) call over the
     # B envs per sampled step (call overhead included), summed over the samples.
     plan_batch = jax.jit(jax.vmap(pibt.plan, in_axes=(None, 0, 0)))
-    n_samples = out.samples.time.shape[0]
-    sampled = [(jax.tree.map(lambda x: x[s], out.samples), jax.tree.map(lambda x: x[s], out.expert_samples))
+    n_samples = steps // every
+    sampled = [(jax.tree.map(lambda x: x[s * every], states), jax.tree.map(lambda x: x[s * every], experts))
                for s in range(n_samples)]
     jax.block_until_ready(plan_batch(env.params, *sampled[0]))
 
@@ -70,16 +72,17 @@ def ours(env, batch: int, steps: int, repeats: int, seed: int, samples: int = 16
         return actions
 
     t_plan = _best(plan_all, repeats)
-    final = jax.device_get(out.final)
+    metrics = jax.device_get(metrics)  # [B] per name: the episode's goals, deliveries, blocked moves
+    goals, deliveries = np.asarray(metrics["goals_reached"]), np.asarray(metrics["deliveries"])
     return {
         "batch": batch, "steps": steps, "compile_s": compile_s, "seconds": t,
         "ms_per_env_step": 1000.0 * t / (steps * batch),
         "ms_per_batch_step": 1000.0 * t / steps,
         "plan_ms_per_env_step": 1000.0 * t_plan / (n_samples * batch),
-        "goals_per_step": float(final.goals_reached.sum(axis=1).mean() / steps),
-        "deliveries_per_step": float(final.deliveries.sum(axis=1).mean() / steps),
-        "collisions": int(final.collisions.sum()),
-        "env0_goals": int(final.goals_reached[0].sum()), "env0_deliveries": int(final.deliveries[0].sum()),
+        "goals_per_step": float(goals.mean() / steps),
+        "deliveries_per_step": float(deliveries.mean() / steps),
+        "collisions": int(np.asarray(metrics["collisions"]).sum()),
+        "env0_goals": int(goals[0]), "env0_deliveries": int(deliveries[0]),
     }
 
 
@@ -101,7 +104,7 @@ def reference(env, steps: int, seed: int, batch: int) -> dict:
     import jax.numpy as jnp
 
     from experts import pibt
-    from pibt_reference import ReferencePIBT
+    from experts.reference.pibt import ReferencePIBT
 
     key = jax.random.split(jax.random.key(seed), batch)[0]  # env 0's key in ours
     k_env, k_exp, k_run = jax.random.split(key, 3)

@@ -32,12 +32,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import statistics
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 
 def _median_ms(fn, args, repeats: int) -> float:
@@ -65,7 +64,7 @@ def measure(agents: int, batch: int, preset: str, map_name: str, order: str, rep
     """One row: ms per environment-step of SePar, PIBT and the observation at N = ``agents``
     (with ``pieces``, also the parts of SePar's decision timed on their own), SePar decoding by
     ``decoding`` (``scan`` | ``jacobi``), for the policy in ``checkpoint`` (any spec
-    :func:`separ_jax.driver.load_policy` reads) or a fresh initialisation of the ``preset``
+    :func:`separ_jax.policy_io.load_policy` reads) or a fresh initialisation of the ``preset``
     network (the training defaults' bind and shield, m = 11)."""
     import jax
 
@@ -73,7 +72,7 @@ def measure(agents: int, batch: int, preset: str, map_name: str, order: str, rep
     from separ_jax.model.api import SeparModel
 
     if checkpoint:
-        from separ_jax.driver import load_policy
+        from separ_jax.policy_io import load_policy
 
         config, params = load_policy(checkpoint)
         settings = dataclasses.replace(config.model, decoding=decoding)
@@ -92,7 +91,7 @@ def measure(agents: int, batch: int, preset: str, map_name: str, order: str, rep
 def measure_model(model, params, agents: int, batch: int, map_name: str, order: str, repeats: int,
                   pieces: bool = False, fov: int = 11, preset: str | None = None) -> dict:
     """:func:`measure`'s row for a given network: ``model`` a :class:`separ_jax.model.api.SeparModel`,
-    ``params`` its parameters (e.g. a trained policy's, :func:`separ_jax.driver.load_policy`),
+    ``params`` its parameters (e.g. a trained policy's, :func:`separ_jax.policy_io.load_policy`),
     ``fov`` the side m of the observation it reads, ``preset`` the label of the row's ``preset``.
     Times in ms per environment-step (median of ``repeats`` / ``batch``), compile excluded."""
     import jax
@@ -235,5 +234,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     sys.exit(main())

@@ -33,10 +33,9 @@ import pathlib
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 VARIANTS = {"mixed": "demo", "bc_only": "bc_only", "rl_only": "rl_only"}  # variant -> separ_jax.config preset
 COLOURS = {"mixed": (31, 119, 180), "bc_only": (44, 160, 44), "rl_only": (214, 39, 40)}
@@ -84,17 +83,19 @@ def make_evaluator(config, episodes: int, seed: int):
     from env.environment import Environment
     from env.map_specs import load_map
     from env.observation import make_observation_tables
-    from separ_jax.evaluate import expert_rollout, policy_rollout
+    from env.rollout import make_evaluation
+    from experts.registry import make_policy
+    from separ_jax.evaluate import separ_policy
 
     env = Environment(load_map(config.env.map), config.env.env_config())
     tables = make_observation_tables(env)
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
-    greedy = policy_rollout(config, env, True)
-    expert = jax.device_get(expert_rollout(env)(env.params, keys))
+    greedy = make_evaluation(env, separ_policy(config, env, "greedy"))
+    expert = jax.device_get(make_evaluation(env, make_policy("pibt", env))(None, env.params, None, keys)[0])
     expert_tp = float(np.mean(expert["throughput"]))
 
     def evaluate(params) -> dict:
-        m = jax.device_get(greedy(params, env.params, tables, keys))
+        m = jax.device_get(greedy(params, env.params, tables, keys)[0])
         return {k: float(np.mean(v)) for k, v in m.items()}
 
     instances = dataclasses.asdict(env.config) | {"map": config.env.map, "episodes": episodes, "seed": seed}

@@ -8,11 +8,12 @@ from ``02-mazes-{mapf,lmapf}-scenarios.yaml``, the first N agents), the environm
 sequences, ``collision_system: soft`` -> ``pogema_soft``), N = 8, 16, 32, 64 agents.
 
 All maps of one (task, N) run as one vmapped, jitted rollout (maps padded with obstacles to a
-common size, see :mod:`experts.batching`; this does not change any move).
+common size, see :mod:`env.padding` and :mod:`experts.batching`; this does not change any move).
 
-Planners (``--planner``, one or several; default ``pibt``):
+Planners (``--planner``, one or several of :mod:`experts.registry`'s; default ``pibt``):
   * ``pibt``: the one-step expert (:mod:`experts.pibt`) in the rollout;
     ``seconds_per_instance`` = the rollout's wall clock / maps (PIBT plans at every step).
+    Every other planner but ``lacam`` (``pibt_swap``, ``random``) runs the same way.
   * ``lacam``: :mod:`experts.lacam`, one batched search over all maps (``jax.vmap`` of
     ``lacam.solve``, compiled ahead and timed alone: ``seconds_per_instance`` = that search's
     wall clock / maps, ``plan_s`` the whole batch), then the plans are executed in the env by the
@@ -48,25 +49,29 @@ import pathlib
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 MAZES = REPO.parent / "shared" / "maps" / "mazes"
 
 
 def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, seed: int = 0, planner: str = "pibt",
                 lacam_iterations: int = 2000, replan_every: int = 16, lacam_restart_after: int = 10,
                 lacam_bound: bool = True) -> dict:
-    """One (task, N, planner) over the maps: a vmapped rollout and its metrics."""
+    """One (task, N, planner) over the maps: a vmapped rollout and its metrics. ``planner``: a
+    name of :mod:`experts.registry` that supports ``task``."""
     import jax
 
     from env.environment import Environment
+    from env.padding import pad_map
+    from env.rollout import make_evaluation
     from env.scenarios import pogema_env_config, pogema_instance
-    from experts.batching import pad_map, stack_params
-    from experts.rollout import baseline_rollout
+    from experts.batching import stack_params
+    from experts.registry import check_task, make_policy
+
+    check_task(planner, task)
 
     prefix = f"02-mazes-{task}"
     config = pogema_env_config(str(root / f"{prefix}-eval-config.yaml"), n)
@@ -79,22 +84,24 @@ def run_setting(task: str, n: int, map_names: list[str], root: pathlib.Path, see
     build_s = time.perf_counter() - t0
 
     steps = config.max_steps
-    keys = jax.random.split(jax.random.key(seed), len(envs))  # only the expert's tie-breaks use it
+    keys = jax.random.split(jax.random.key(seed), len(envs))  # the instances are the scenario's: only planners use it
     extra = {}
-    if planner == "pibt":
-        run = baseline_rollout(envs[0], steps, policy="pibt", params_batched=True)
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(params, keys))
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(run(params, keys))
-        run_s = time.perf_counter() - t0
-        final, blocked, seconds = out.final, int(out.blocked.sum()), run_s
-    else:
+    if planner == "lacam":
         final, blocked, compile_s, run_s, seconds, extra = _run_lacam(envs[0], params, keys, task, steps,
                                                                        lacam_iterations, replan_every,
                                                                        lacam_restart_after, lacam_bound)
-    metrics = jax.device_get(jax.vmap(envs[0].metrics)(final, params))
+        metrics = jax.device_get(jax.vmap(envs[0].metrics)(final, params))
+    else:  # the planner plans at every step of the rollout
+        evaluation = make_evaluation(envs[0], make_policy(planner, envs[0]), steps, params_axis=0)
+        run = lambda: evaluation(None, params, None, keys)[0]
+        t0 = time.perf_counter()
+        jax.block_until_ready(run())
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        metrics = jax.block_until_ready(run())
+        run_s = seconds = time.perf_counter() - t0
+        metrics = jax.device_get(metrics)
+        blocked = int(np.asarray(metrics["collisions"]).sum())
 
     row = {"task": task, "agents": n, "planner": planner, "maps": len(envs), "steps": steps, "collisions": blocked,
            "build_s": build_s, "compile_s": compile_s, "run_s": run_s,
@@ -125,12 +132,15 @@ def _run_lacam(env, params, keys, task: str, steps: int, iterations: int, replan
 
     from env.rollout import make_rollout, reset_episodes
     from experts import lacam
-    from experts.policies import LaCAMPolicy
+    from experts.registry import make_policy
 
     one_shot = task == "mapf"
-    cfg = lacam.LaCAMConfig(max_nodes=iterations, max_iterations=iterations, max_length=steps,
-                            horizon=steps, restart_after=restart_after, bound=bound)
-    policy = LaCAMPolicy(env.num_agents, cfg, replan_every=0 if one_shot else replan_every, planning=not one_shot)
+    # The plan buffer and the horizon are the episode's; one-shot: no search in the rollout (the
+    # batched search below is timed alone), lifelong: a replan every ``replan_every`` steps.
+    policy = make_policy("lacam", env, iterations=iterations, replan_every=replan_every, max_length=None,
+                         horizon=steps, steps=steps, restart_after=restart_after, bound=bound,
+                         planning=not one_shot)
+    cfg = policy.config
     start, run_key = jax.jit(lambda p, k: reset_episodes(env, policy, k, p, 0))(params, keys)
     rollout = jax.jit(make_rollout(env, policy, steps, emit=lambda s: (jnp.sum(s.info.blocked, axis=-1),
                                                                       s.extras["lacam_status"]), params_axis=0))
@@ -165,15 +175,26 @@ def _run_lacam(env, params, keys, task: str, steps: int, iterations: int, replan
     return final.env, int(np.asarray(blocked).sum()), compile_s, run_s, seconds, extra
 
 
+TASKS = ("mapf", "lmapf")
+
+
+def planner_names(tasks=TASKS) -> tuple[str, ...]:
+    """The registered planners (:func:`experts.registry.names`) that support some of ``tasks``."""
+    from experts.registry import names
+
+    return tuple(dict.fromkeys(name for task in tasks for name in names(task)))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--agents", type=int, nargs="+", default=[8, 16, 32, 64])
     p.add_argument("--maps", type=int, default=128, help="how many of the 128 maze maps (the first ones)")
-    p.add_argument("--tasks", nargs="+", default=["mapf", "lmapf"], choices=["mapf", "lmapf"])
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     p.add_argument("--root", default=str(MAZES), help="directory of the POGEMA mazes files")
-    p.add_argument("--planner", nargs="+", default=["pibt"], choices=["pibt", "lacam"],
-                   help="planners to run, each on every (task, N): pibt (one-step expert) and/or lacam")
+    p.add_argument("--planner", nargs="+", default=["pibt"], choices=planner_names(),
+                   help="planners to run, each on every (task, N), from experts/registry.py: pibt (the one-step "
+                        "expert), lacam (its batched search timed alone), ... (each must support every --tasks)")
     p.add_argument("--lacam-iterations", type=int, default=2000,
                    help="LaCAM's iteration (and node) budget per instance (default 2000)")
     p.add_argument("--replan-every", type=int, default=16, help="lifelong LaCAM: steps between replans (default 16)")
@@ -196,7 +217,15 @@ def main(argv=None) -> int:
         return 2
 
     from env.errors import InputError
+    from experts.registry import check_task
 
+    try:
+        for planner in args.planner:
+            for task in args.tasks:
+                check_task(planner, task)
+    except InputError as e:
+        print(f"pogema_suite: error: --planner {e}", file=sys.stderr)
+        return 2
     root = pathlib.Path(args.root)
     names = [f"validation-mazes-seed-{i:03d}" for i in range(min(args.maps, 128))]
     result = {"machine": machine(), "rows": []}

@@ -45,10 +45,9 @@ import subprocess
 import sys
 import time
 
-from machine_info import describe, machine
+from benchmarks.machine_info import describe, machine
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 
 def matmul_flops(n: int, repeats: int) -> dict:

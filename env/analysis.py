@@ -7,10 +7,9 @@
 * :func:`find_corridors` — single-file corridors and their endpoints (observation channels 10–12);
 * :func:`map_stats` — the Path Finding Complexity Index (PFCI) and the numbers behind it.
 
-Everything here is plain numpy with no Python loop over cells: the per-map constants the
-jitted environment needs are built once, before any tracing, so they must be cheap even for a
-few thousand sources on a 150×150 map. Coordinates are ``(row, col)``, row 0 at the top;
-distances are in moves (one move = one 4-neighbour step).
+Plain numpy with no Python loop over cells (the per-map constants are built once, before any
+tracing). Coordinates are ``(row, col)``, row 0 at the top; distances are in moves (one move =
+one 4-neighbour step).
 """
 
 from __future__ import annotations
@@ -28,16 +27,12 @@ from overflow when small numbers are added to it (``UNREACHABLE + 4096`` still f
 PFCI_ALPHA = 1e-3
 """The coefficient α of the effective edge sparsity ``v_e = α / (ρ_e ρ_t)`` (the paper's value)."""
 
-# Budget of (source, padded cell) pairs processed at once by bfs_distances: ~9 bytes per pair
-# (int32 distances + int32 dedup stamps + bool visited), about 10 MB. The scattered reads and
-# writes of the frontier BFS are cache-bound, so chunks this small measured ~2x faster than
-# 8x larger ones, and memory stays bounded however many sources the caller asks for.
+# (source, padded cell) pairs bfs_distances processes at once. The frontier BFS's scattered
+# reads and writes are cache-bound, so small chunks are faster, and memory stays bounded.
 _BFS_CHUNK_PAIRS = 1 << 20
 
-
-# Bytes per (source, padded cell) pair of one chunk: 9 for the chunk's distances, stamps and
-# visited flags, plus a margin for the frontier arrays. Measured peak besides the output
-# (tracemalloc): 12.5 MiB for 1 Mi pairs on den520d and on a 300x300 room, under 16 MiB.
+# Bytes per pair of one chunk: 9 for distances, dedup stamps and visited flags, plus a margin
+# for the frontier arrays.
 _BFS_BYTES_PER_PAIR = 16
 
 
@@ -65,24 +60,19 @@ def degrees(free: np.ndarray) -> np.ndarray:
 def bfs_distances(free: np.ndarray, sources: np.ndarray) -> np.ndarray:
     """Shortest-path distances (4-neighbour moves) from each source to every cell.
 
-    A frontier BFS run for all sources at once: the frontier is a flat array of
-    ``(source, cell)`` pairs, so the total work is proportional to the size of the answer
-    (sources × free cells) rather than to sources × cells × map diameter, which is what a dense
-    boolean-shift BFS would cost. Sources are processed in chunks so that working memory stays
-    bounded (about 10 MB besides the output) however many sources are given. About 0.1–0.3 s
-    for all ~1400 free cells of ``warehouse_small`` on one CPU core.
+    A frontier BFS for all sources at once over a flat array of ``(source, cell)`` pairs: work
+    proportional to sources × free cells (not × map diameter, as a dense boolean-shift BFS),
+    in chunks of sources, so memory besides the output is bounded (:func:`bfs_working_bytes`).
 
     Args:
       free: ``[H, W]`` bool, True on traversable cells.
       sources: ``[G, 2]`` int ``(row, col)``; each must be a free cell of the map.
     Returns:
-      ``[G, H, W]`` int32: ``out[g, r, c]`` is the number of moves from ``sources[g]`` to
-      ``(r, c)`` (0 at the source); :data:`UNREACHABLE` on obstacles and on free cells in
-      another connected component. By symmetry of the grid graph this is also the distance
-      *to* the source, which is how the environment uses it (distance to a goal).
+      ``[G, H, W]`` int32: ``out[g, r, c]`` is the moves from ``sources[g]`` to ``(r, c)`` (0 at
+      the source; by symmetry also the distance *to* it); :data:`UNREACHABLE` on obstacles and
+      in other connected components.
     Raises:
-      ValueError: a source off the map or on an obstacle (a programming error: the map
-        builders validate goal cells before they get here).
+      ValueError: a source off the map or on an obstacle (the map builders validate goals).
     """
     free = _as_free(free)
     h, w = free.shape
@@ -143,9 +133,8 @@ def bfs_working_bytes(shape: tuple[int, int], num_sources: int) -> int:
       shape: ``(H, W)`` of the map.
       num_sources: G, the number of sources.
     Returns:
-      bytes (int): one chunk's working arrays. It does not grow with G beyond one chunk
-      (about 16 MiB; one source's worth, ``16 (H + 2) (W + 2)`` B, on maps over 1 Mi cells).
-      The output itself is ``G * H * W * 4`` bytes.
+      bytes (int): one chunk's working arrays, not growing with G beyond one chunk (16 MiB,
+      or ``16 (H + 2) (W + 2)`` on maps over 1 Mi cells). The output is ``4 G H W`` bytes.
     """
     h, w = (int(x) for x in shape)
     cells = (h + 2) * (w + 2)
@@ -189,11 +178,9 @@ def spread_cells(cells: np.ndarray, k: int) -> np.ndarray:
     The cells are ordered along a Hilbert curve over the smallest power-of-two square holding
     them, cut into ``k`` runs of (nearly) equal count, and the middle cell of each run is kept.
     A Hilbert run is a spatially compact piece of the map, so every region gets goals in
-    proportion to its cells, with no clumps and no gaps. Why not the alternatives: a stride
-    over row-major order aliases with the width (a stride of exactly W keeps one column), and
-    a seeded random choice clumps and depends on NumPy's generator streams, which NumPy does
-    not promise to keep across versions. This rule is integer arithmetic only, so a map and a
-    ``k`` give the same subset on every machine.
+    proportion to its cells. (A row-major stride aliases with the width; a seeded random
+    choice clumps and depends on NumPy's generator streams.) Integer arithmetic only, so a map
+    and a ``k`` give the same subset on every machine.
 
     Args:
       cells: ``[G, 2]`` int ``(row, col)``, distinct, non-negative.
@@ -216,9 +203,7 @@ def _label_graph(n: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Connected components of an undirected graph on nodes ``0..n-1`` with edges ``u[i]–v[i]``.
 
     Union–find in numpy: every round hooks the larger root of each edge onto the smaller one,
-    then compresses paths by pointer jumping. Roots only ever decrease, so the result maps
-    every node to the smallest node index of its component. Rounds are few in practice
-    (logarithmic on grids), each linear in the number of edges.
+    then compresses paths by pointer jumping (rounds are few, each linear in the edges).
 
     Returns:
       ``[n]`` int64, the smallest node index of each node's component.
@@ -299,28 +284,23 @@ def is_connected(free: np.ndarray) -> bool:
 class Corridors:
     """The single-file corridors of a map (SPEC §3.2).
 
-    A corridor is a maximal chain of free cells each with exactly two free 4-neighbours. Its
+    A corridor is a maximal chain of free cells with exactly two free 4-neighbours each. Its
     endpoints are the two cells just outside the chain where it meets the rest of the map (a
-    junction, or the dead-end cell when the chain runs into a dead end); its length is the
-    number of chain cells plus the two endpoints. Endpoint cells are not chain cells, so they
-    carry ``cell_corridor == -1`` (a junction may be an endpoint of several corridors).
+    junction, or a dead-end cell); its length is chain cells + 2. Endpoints are not chain
+    cells (``cell_corridor == -1``; a junction may end several corridors). Edge cases
+    (``tests/test_analysis.py``):
 
-    Edge cases (decided here, tested in ``tests/test_analysis.py``):
+    * a one-cell chain between two junctions is a corridor of length 3 (e.g. the corner cell
+      of an open room);
+    * a chain whose two ends meet the same cell (a loop off a junction) is one corridor with
+      that cell as both endpoints (counted twice in its length);
+    * a closed ring of degree-2 cells meeting nothing else is *not* a corridor (agents in it
+      can pass each other by going round), nor is a dead-end cell right next to a junction,
+      an isolated cell or an isolated pair.
 
-    * a one-cell chain between two junctions is a corridor of length 3 (this includes the
-      corner cell of an open room, which has exactly two free neighbours);
-    * a chain whose two ends meet the same cell (a loop hanging off a junction) is one
-      corridor whose endpoints are that cell twice; its length still counts it twice;
-    * a closed ring of degree-2 cells that meets nothing else is *not* a corridor: it has no
-      cell where it meets the rest of the map, and agents in it can pass each other by going
-      round, so it is not single-file in the sense the observation needs;
-    * a dead-end cell right next to a junction (no degree-2 cell between) is not a corridor,
-      and neither is an isolated cell or an isolated pair of cells.
-
-    Orientation: endpoint 0 is the endpoint that comes first in row-major order (when both are
-    one cell, the chain end that comes first in row-major order is taken as the side of
-    endpoint 0). ``position`` numbers the chain from endpoint 0 (position 0) to endpoint 1
-    (position ``length - 1``), so moving along the corridor towards endpoint 1 increases it.
+    Endpoint 0 comes first in row-major order (when both are one cell, the chain end first in
+    row-major order takes endpoint 0's side); ``position`` increases from endpoint 0 (0) to
+    endpoint 1 (``length - 1``).
 
     Attributes:
       cell_corridor: ``[H, W]`` int32, corridor id ``0..C-1`` of each chain cell, -1 elsewhere.
@@ -363,9 +343,8 @@ class Corridors:
 def find_corridors(free: np.ndarray) -> Corridors:
     """Finds the corridors of a map (see :class:`Corridors` for the definition and edge cases).
 
-    Vectorised: degree-2 cells are grouped into chains by union–find, the chain ends are the
-    chain cells with fewer than two chain neighbours, and positions along each chain come from
-    one multi-source BFS inside the chain cells started at every chain's endpoint-0 end.
+    Vectorised: degree-2 cells are grouped into chains by union–find, and positions come from
+    one multi-source BFS inside the chains from every chain's endpoint-0 end.
 
     Args:
       free: ``[H, W]`` bool, True on traversable cells.

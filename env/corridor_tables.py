@@ -1,29 +1,11 @@
 """Per-map corridor tables for the observation (SPEC §3.6, channels 10–12), built once on the host.
 
-:func:`env.analysis.find_corridors` describes the corridors of a map (chain cells, their place
-along the chain, the two endpoints). The observation needs two more things, both static per
-map, which are tabulated here in numpy so that the jitted observation only gathers:
-
-* the normalised endpoint difference of every corridor (channels 10–11);
-* for every cell and every action, *which corridor a move touches and in which direction*
-  (channel 12): the move's direction along the corridor is ``+1`` towards endpoint 1 (the
-  place along the chain increases), ``-1`` towards endpoint 0, ``0`` for staying.
-
-Move rule (cell ``u``, action ``a``, target ``v = u + delta(a)``):
-
-* ``u`` is a chain cell of corridor ``c``: the move touches ``c``; staying (NOOP) or a move
-  into an obstacle / off the map has direction 0; a move to a chain cell of ``c`` has the sign
-  of ``position(v) - position(u)``; a move out of the chain to an endpoint leaves by endpoint
-  0 (direction -1) from the chain cell at position 1 and by endpoint 1 (+1) from the chain
-  cell at position ``length - 2`` (a one-cell chain is both: the endpoint it steps onto
-  decides, endpoint 0 checked first);
-* ``u`` is not a chain cell and ``v`` is a chain cell of corridor ``c`` (``u`` is then one of
-  ``c``'s endpoints): the move *enters* ``c``, direction +1 when it enters from endpoint 0 at
-  position 1, -1 when it enters from endpoint 1 at position ``length - 2``;
-* otherwise the move touches no corridor (id ``C``, the "none" row of the tables).
-
-A loop corridor (both endpoints the same junction) follows the same rule: which chain end
-the move uses decides the direction.
+:func:`env.analysis.find_corridors` describes a map's corridors (chain cells, their place along
+the chain, the two endpoints). The observation needs two more static tables, built here in
+numpy so that the jitted observation only gathers: the normalised endpoint difference of every
+corridor (:func:`corridor_deltas`, channels 10–11) and, for every cell and action, which
+corridor a move touches and in which direction along it (:func:`move_tables`, channel 12).
+:func:`build` makes all of them.
 """
 
 from __future__ import annotations
@@ -37,12 +19,11 @@ from env.types import ACTION_DELTAS, NUM_ACTIONS
 def corridor_deltas(corridors: Corridors) -> np.ndarray:
     """Normalised endpoint differences of the corridors (observation channels 10–11).
 
-    ``delta[c] = (endpoint 1 - endpoint 0) / (length - 1)``: endpoint 0 is the endpoint first in
-    row-major order (so ``delta_row >= 0``, and ``delta_col >= 0`` when ``delta_row == 0``);
-    ``length - 1`` is the number of moves from one endpoint to the other along the corridor, so
-    ``|delta_row| + |delta_col| <= 1``, with equality for a corridor that never turns back on
-    itself (a straight corridor is ``(0, 1)`` horizontal or ``(1, 0)`` vertical; an L-shaped
-    one of 3 + 4 moves is ``(3/7, ±4/7)``); a loop corridor (one junction twice) is ``(0, 0)``.
+    ``delta[c] = (endpoint 1 - endpoint 0) / (length - 1)``: endpoint 0 is first in row-major
+    order (so ``delta_row >= 0``, and ``delta_col >= 0`` when ``delta_row == 0``); ``length - 1``
+    is the moves between the endpoints along the corridor, so ``|delta_row| + |delta_col| <= 1``,
+    with equality for a corridor that never turns back (straight: ``(0, 1)`` or ``(1, 0)``; an
+    L of 3 + 4 moves: ``(3/7, ±4/7)``); a loop corridor (one junction twice) is ``(0, 0)``.
 
     Args:
       corridors: :func:`env.analysis.find_corridors` of the map (C corridors).
@@ -59,7 +40,21 @@ def corridor_deltas(corridors: Corridors) -> np.ndarray:
 
 
 def move_tables(corridors: Corridors) -> tuple[np.ndarray, np.ndarray]:
-    """Which corridor each move touches and its direction along it (see the module docstring).
+    """Which corridor each move touches and its direction along it.
+
+    Direction ``+1`` is towards endpoint 1 (the place along the chain increases), ``-1``
+    towards endpoint 0, ``0`` for staying. For cell ``u``, action ``a``, ``v = u + delta(a)``:
+
+    * ``u`` a chain cell of corridor ``c``: the move touches ``c``; NOOP or a move into an
+      obstacle / off the map has direction 0; a move to a chain cell of ``c`` has the sign of
+      ``position(v) - position(u)``; a move out to an endpoint leaves by endpoint 0 (-1) from
+      position 1 and by endpoint 1 (+1) from position ``length - 2`` (a one-cell chain is both:
+      the endpoint it steps onto decides, endpoint 0 checked first);
+    * ``u`` not a chain cell, ``v`` a chain cell of ``c`` (``u`` is then an endpoint): the
+      move *enters* ``c``, +1 from endpoint 0 at position 1, -1 from endpoint 1 at position
+      ``length - 2``;
+    * otherwise no corridor (id ``C``). A loop corridor (one junction twice) follows the same
+      rule: the chain end the move uses decides.
 
     Args:
       corridors: :func:`env.analysis.find_corridors` of the map (C corridors, map ``[H, W]``).

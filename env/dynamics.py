@@ -14,10 +14,9 @@
 In both, following into a cell its occupant leaves and rotations of three or more agents are
 allowed, and the result never puts two agents in one cell nor swaps two agents.
 
-Both are computed order-independently with two scatters over the ``H*W`` cell grid and a few
-gathers; step 4 is settled by pointer doubling (no Python loop over agents; vmappable). On
-CPU the gathers are the step's main cost, so the code avoids table lookups where arithmetic
-does (action deltas, opposite actions) and answers "obstacle?" and "occupant?" with one gather.
+Both are computed order-independently (:func:`resolve_moves`: two scatters over the ``H*W``
+grid, a few gathers, pointer doubling for the chains; vmappable). Gathers dominate on CPU, so
+arithmetic replaces table lookups where it can and one gather answers "obstacle? occupant?".
 """
 
 from __future__ import annotations
@@ -37,8 +36,8 @@ def _settle_chains(moving: jax.Array, occupant: jax.Array) -> jax.Array:
     After step 3 every cell is the target of at most one mover, so "i waits on the occupant of
     its target" is a graph of in-degree <= 1: chains, each ending at a stayer (the whole chain
     stays) or at an empty cell (it moves), and cycles (rotations: they move). Pointer doubling
-    finds each chain's end with gathers only, and stops as soon as no pointer moves (at most
-    ceil(log2 N) rounds: typical chains are short).
+    finds each chain's end with gathers only, stopping when no pointer moves (at most
+    ceil(log2 N) rounds).
 
     Args:
       moving: ``[N]`` bool movers after steps 1-3.

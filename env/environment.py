@@ -1,41 +1,25 @@
 """The environment: pure ``reset`` / ``step`` over :class:`env.types.EnvState` (SPEC §3.3–3.7).
 
-Typical use (``load_map`` from :mod:`env.map_specs`)::
+::
 
+    from env.map_specs import load_map
     env = Environment(load_map("warehouse_small"), EnvConfig(num_agents=64, task="mapd"))
     state = env.reset(jax.random.key(0))
     state, reward, done, info = env.step(jax.random.key(1), state, actions)   # actions [N]
 
-N is ``config.num_agents`` throughout. ``reset`` and ``step`` are pure and jittable; ``jax.vmap``
-over keys/states batches them, and ``jax.jit`` of a ``lax.scan`` over ``step`` gives a rollout.
-``params`` defaults to the environment's own map constants; passing it explicitly (it is a
-pytree) lets a jitted function take it as an argument instead of baking it in as a constant,
-and lets same-shaped maps or instances be vmapped. ``step`` does not reset a finished episode:
-wrap it (or call ``reset``) where an auto-resetting loop is wanted, so evaluation code sees the
-true final state.
+N is ``config.num_agents``. ``reset`` and ``step`` are pure and jittable; ``jax.vmap`` over
+keys/states batches them. ``params`` defaults to the environment's own map constants; passing
+it explicitly (a pytree) keeps it out of a jitted program's constants and lets same-shaped maps
+be vmapped. ``step`` never auto-resets (see :class:`env.wrappers.ObservationWrapper`).
 
 One step, in order: the move (:func:`env.dynamics.resolve_moves`; a refused move is
-``blocked``, and ``state.collisions`` counts them), goals reached, the task's goal bookkeeping
-(:func:`env.tasks.advance`), rewards (:func:`env.rewards.step_rewards`), done
-(:func:`env.tasks.termination`).
+``blocked`` and counted in ``state.collisions``), goals reached (an agent standing on its goal
+after the move), the task's goal bookkeeping (:func:`env.tasks.advance`), rewards
+(:func:`env.rewards.step_rewards`), done (:func:`env.tasks.termination`: the time limit, or in
+``mapf`` every agent on its goal).
 
-Episode semantics:
-  * every step costs ``step_penalty`` per agent, plus ``collision_penalty`` for a blocked move
-    (the numbers and the reward modes: :mod:`env.rewards`);
-  * an agent "reaches" its goal when it stands on it after the move (``lmapf``: then it gets
-    its next goal at once, like POGEMA's ``on_target: restart``; ``mapf``: its goal stays, like
-    ``on_target: nothing``, and the goal reward is paid on arrival only);
-  * ``done`` is the time limit (``info.truncated``) or, in ``mapf``, every agent on its goal
-    (``info.terminated``). Learners must bootstrap through truncation.
-
-Memory: the ``[G, H, W]`` int32 distance table is the one per-map constant that can outgrow a
-machine (G goal cells x H x W x 4 B; every free cell of a 300x300 room is 30 GiB, built on the
-host and then copied, so twice that at the peak). The constructor estimates it before
-allocating anything and refuses a map over its budget with an :class:`InputError` naming the
-bytes and the ways out (``EnvConfig.max_goal_cells``, a larger budget, a smaller map). The
-budget is ``Environment(..., memory_budget=BYTES)``, else the environment variable
-``SEPAR_MEMORY_BUDGET`` (bytes, or with a binary suffix: ``512M``, ``8G``, ``8GiB``), else
-:data:`DEFAULT_MEMORY_BUDGET` (4 GiB).
+The ``[G, H, W]`` int32 distance table can outgrow a machine; the constructor checks it against
+a memory budget before allocating anything (:func:`table_bytes`, ``memory_budget``).
 """
 
 from __future__ import annotations
@@ -60,10 +44,8 @@ MEMORY_BUDGET_VAR = "SEPAR_MEMORY_BUDGET"
 DEFAULT_MEMORY_BUDGET = 4 << 30
 """Memory budget (bytes) of the per-map tables when neither the argument nor the variable is set."""
 
-# Per-cell bytes of the other per-map tables, an allowance that covers cell_goal and the
-# obstacle copies here and the observer's corridor tables ([H, W] + [H, W, 5] int32 each, built
-# later by env.observation.make_observation_tables): small beside the distance table, but it
-# keeps the estimate an upper bound for maps with few goal cells.
+# Per-cell allowance for the smaller per-map tables (cell_goal, obstacle copies, the observer's
+# [H, W] + [H, W, 5] int32 corridor tables): keeps the estimate an upper bound.
 _PER_CELL_BYTES = 64
 
 _UNITS = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
@@ -105,18 +87,17 @@ class Environment:
       distances: build the ``[G, H, W]`` BFS distance tables (the expert and the observation
         need them; a dynamics-only benchmark can skip them).
       memory_budget: bytes the per-map tables may take while they are built (an int, or a
-        string such as ``"8G"``); default: ``$SEPAR_MEMORY_BUDGET``, else 4 GiB. A map whose
-        tables would need more is refused before anything is allocated (see the module
-        docstring and :func:`table_bytes`).
+        string such as ``"8G"``, :func:`parse_bytes`); default: ``$SEPAR_MEMORY_BUDGET``, else
+        :data:`DEFAULT_MEMORY_BUDGET` (4 GiB). A map whose tables would need more
+        (:func:`table_bytes`) is refused before anything is allocated, with an
+        :class:`InputError` naming the bytes and the ways out (``EnvConfig.max_goal_cells``, a
+        larger budget, a smaller map).
 
-    Goal set: MAPD uses pickups ∪ drop-offs (∪ the order file's cells); an instance uses its
-    own goals; otherwise (``mapf``/``lmapf`` with sampled goals) every goal-eligible free cell of
-    the largest connected component, or, with ``config.max_goal_cells = K > 0`` and more
-    eligible cells than K, K of them spread evenly over the map
-    (:func:`env.analysis.spread_cells`). Random starts are drawn from the start-eligible cells of
-    that component, so every sampled goal is reachable. Instances are checked at build time:
-    a goal unreachable from its agent's start is an :class:`InputError`, never a mid-episode
-    surprise.
+    Goal set: MAPD uses pickups ∪ drop-offs (∪ the order file's cells); an instance its own
+    goals; otherwise every goal-eligible free cell of the largest connected component (at most
+    ``config.max_goal_cells`` of them, spread evenly). Random starts come from the
+    start-eligible cells of that component, so every sampled goal is reachable; an instance's
+    goal unreachable from its agent's start is an :class:`InputError` at build time.
 
     Raises:
       InputError: a bad instance, order table or budget, a map that cannot host the task, or
@@ -231,9 +212,9 @@ class Environment:
 
         ``throughput`` = goals reached per step (MAPD counts pickups and drop-offs, as the
         paper), ``deliveries_per_step``, ``collisions`` (blocked moves),
-        ``blocked_per_agent_step`` (blocked moves per agent per step), and for ``mapf``:
-        ``success`` (all on goal), ``soc`` (sum over agents of the step each arrived on its
-        goal and stayed, or the steps taken if it is not on it) and ``makespan``.
+        ``blocked_per_agent_step``; for ``mapf`` also ``on_goal``, ``success`` (all on goal),
+        ``soc`` (sum over agents of the arrival step, or the steps taken if off its goal) and
+        ``makespan``.
         """
         params = self.params if params is None else params
         steps = jnp.maximum(state.time, 1).astype(jnp.float32)
@@ -308,8 +289,8 @@ def format_bytes(n: int) -> str:
 def table_bytes(shape: tuple[int, int], num_goals: int, with_distances: bool = True) -> int:
     """Peak bytes of building the per-map tables of an ``H x W`` map with G goal cells.
 
-    The ``[G, H, W]`` int32 distance table counts twice (it is built in numpy, then copied to
-    the device; on CPU both copies share the host's memory until the first is freed), plus the
+    The ``[G, H, W]`` int32 distance table counts twice (built in numpy, then copied to the
+    device; on CPU both copies share the host's memory until the first is freed), plus the
     BFS working memory (:func:`env.analysis.bfs_working_bytes`) and an allowance of
     ``64 B`` per cell for the smaller ``[H, W]``-sized tables (``cell_goal``, the observer's
     corridor tables).

@@ -1,72 +1,24 @@
 """Seeded generators of POGEMA-like training maps: mazes and random grids (host-side numpy).
 
-The shipped ``mazes`` policy must never see POGEMA's evaluation mazes
-(``../shared/maps/mazes``), so it trains on maps generated here whose statistics match them.
-Every generator is a pure function of ``(seed, parameters)``; its random numbers come from a
-small SplitMix64 stream of Python integers (:class:`SplitMix64`), not from NumPy's
-``Generator`` methods, whose streams NumPy does not promise to keep across versions: a seed
-names the same map on every machine and with every NumPy.
+::
 
-Families (:data:`FAMILIES`):
+    obstacles = generate("mazes", 7)                  # [H, W] bool, True = wall
+    grid_map = load_generated("generated:random:7")   # a GridMap (what load_map returns)
 
-* ``mazes`` (:class:`MazeParams`, :func:`generate_maze`): odd sides drawn from {17, 19, 21};
-  walls are trees of segments on the lattice of odd-odd cells (a *pillar* at each lattice point,
-  a *connector* between two lattice points two cells apart), grown by random walks that prefer
-  to go straight and only step onto lattice points that are still free; a walk may also start
-  on the map's border (a wall grows in from outside). Why this keeps every free cell in one
-  4-connected component: the walls are a forest in which two different trees never touch, not
-  even diagonally (two connectors that touch diagonally share a lattice point, so they are one
-  tree), and each tree touches the border at most once (a walk never steps onto the border). A
-  union of pairwise separate trees with at most one attachment each to the outside encloses
-  nothing, so the free cells are connected. The generator checks it anyway.
-* ``random`` (:class:`RandomParams`, :func:`generate_random`): POGEMA's random maps, every cell
-  an obstacle with probability ``density``, sides 17..21. Such maps have pockets; the generator
-  keeps only the largest free component (the other free cells become obstacles), so its maps
-  are connected too.
+The shipped ``mazes`` policy must never see POGEMA's evaluation mazes, so it trains on maps
+generated here whose statistics match them (``python -m env.mazegen`` prints generated against
+validation statistics; no generated maze of seeds 0-511 equals a validation maze other than
+the two wall-less ones, ``tests/test_mazegen.py``). Generators are pure functions of
+``(seed, parameters)`` drawing from :class:`SplitMix64` (Python integers), not from NumPy's
+``Generator``, whose streams NumPy does not promise to keep: a seed names the same map on every
+machine. Families (:data:`FAMILIES`): ``mazes`` (:func:`generate_maze`) and ``random``
+(:func:`generate_random`); a map's free cells are one 4-connected component of at least
+``min_free`` cells (enough for 64 agents' starts and goals).
 
-Every map has at least ``min_free`` free cells (``mazes`` stops growing walls there, ``random``
-draws again), enough for 64 agents' starts and goals.
-
-Statistics, generated (seeds 0-255, :func:`summarize` of :func:`generate`) against POGEMA's
-validation maps (128 each, ``maps.yaml``), mean ± std (free-cell connectivity: the fraction of
-free cells in the largest component):
-
-=================  ================  ================  ================  ================
-statistic          mazes generated   mazes validation  random generated  random validation
-=================  ================  ================  ================  ================
-height             19.73 ± 1.50      19.72 ± 1.43      18.93 ± 1.38      19.30 ± 1.40
-width              19.40 ± 1.59      19.42 ± 1.55      19.03 ± 1.49      19.09 ± 1.44
-obstacle density   0.298 ± 0.092     0.297 ± 0.101     0.201 ± 0.066     0.203 ± 0.058
-free cells         268.8 ± 46.9      269.1 ± 47.2      287.8 ± 38.1      293.4 ± 36.9
-l_corr (PFCI)      4.11 ± 0.45       4.16 ± 0.54       3.21 ± 0.10       3.23 ± 0.10
-v_e (PFCI)         0.0738 ± 0.0131   0.0737 ± 0.0139   0.0587 ± 0.0076   0.0611 ± 0.0081
-largest component  1.000 ± 0.000     1.000 ± 0.000     1.000 ± 0.000     0.988 ± 0.017
-=================  ================  ================  ================  ================
-
-Density quantiles (10 / 50 / 90 %), mazes: generated 0.146 / 0.333 / 0.376 (192 seeds),
-validation 0.118 / 0.336 / 0.381. The fewest free cells among maze seeds 0-1023: 172 (validation:
-179). The only validation mazes a seed can reproduce are the two without any wall (empty 21x21
-and 17x19 grids; the generator draws a wall-less map about once in 120 seeds, 35 of seeds
-0-4095, the validation set holds 2 of 128); no generated maze equals any other validation maze
-(``tests/test_mazegen.py`` checks seeds 0-511).
-
-(``python -m env.mazegen`` prints this table; the validation columns need ``../shared/maps``.)
-
-Map specs (:func:`parse_spec`, used by :func:`env.map_specs.load_map`):
-
-* ``generated:FAMILY:SEED`` — one generated map at its own size, every free cell a start and
-  a goal; ``SEED`` is a decimal integer in ``[0, 2**63)``.
-* ``generated:FAMILY`` — as a map, the held-out evaluation map ``generated:FAMILY:0``; as the
-  training ``env.map``, a *stream*: a fresh generated map every chunk (:func:`stream_map`).
-
-Streams. A training stream needs maps of one shape, so that the compiled chunk never
-recompiles: :func:`stream_map` pads each map with obstacles to the family's largest size
-(bottom and right, as :func:`experts.batching.pad_map`; the observation reads cells off the map
-as obstacles anyway) and marks exactly ``min_free`` start cells and ``min_free`` goal cells
-(two seeded random subsets of the free cells), so the environment's start and goal sets have
-the same size on every map. The map of the chunk that starts at iteration ``i`` of a run with
-seed ``s`` is ``generated:FAMILY:stream_seed(s, i)``; stream seeds are at least ``2**32``, so a
-map named with a smaller seed (``generated:mazes:0`` ... ) is never trained on by any stream.
+Map specs (:func:`parse_spec`): ``generated:FAMILY:SEED`` is one map at its own size, every free
+cell a start and a goal; ``generated:FAMILY`` is the held-out map of seed 0, or, as the training
+``env.map``, a stream of fresh maps of one padded shape (:func:`stream_map`, :func:`stream_seed`;
+stream seeds are at least ``2**32``, so a map named by a smaller seed is never trained on).
 """
 
 from __future__ import annotations
@@ -80,9 +32,10 @@ import numpy as np
 from env.analysis import is_connected, largest_component_mask, map_stats
 from env.errors import InputError
 from env.maps import GridMap, make_map
+from env.padding import pad_obstacles
 
 PREFIX = "generated:"
-"""Map specs that start with this name generated maps (see the module docstring)."""
+"""Map specs that start with this name generated maps (:func:`parse_spec`)."""
 
 MAX_SEED = 2**63
 """Seeds are integers in ``[0, MAX_SEED)``."""
@@ -244,8 +197,14 @@ FAMILIES: dict[str, tuple[int, Params]] = {
 def generate_maze(seed: int, params: MazeParams = MazeParams()) -> np.ndarray:
     """One maze: ``[H, W]`` bool obstacles (True = wall), H and W odd from ``params.sizes``.
 
-    A pure function of ``(seed, params)``; the free cells are one 4-connected component (see the
-    module docstring) and number at least ``params.min_free``.
+    Walls are trees of segments on the lattice of odd-odd cells (a *pillar* at each lattice
+    point, a *connector* between two lattice points two cells apart), grown by random walks that
+    prefer to go straight and only step onto free lattice points; a walk may also start on the
+    border (a wall grows in from outside). Two different trees never touch, not even diagonally
+    (diagonally touching connectors share a lattice point), and each touches the border at most
+    once, so the walls enclose nothing: the free cells are one 4-connected component (checked
+    by :func:`generate` anyway), at least ``params.min_free`` of them. A pure function of
+    ``(seed, params)``.
     """
     rng = SplitMix64(FAMILIES["mazes"][0], seed)
     h = params.sizes[rng.weighted(params.height_weights)]
@@ -376,7 +335,7 @@ def is_stream(spec: str) -> bool:
 
 
 def load_generated(spec: str) -> GridMap:
-    """The map a ``generated:`` spec names (see the module docstring): ``generated:FAMILY:SEED``
+    """The map a ``generated:`` spec names: ``generated:FAMILY:SEED``
     at its own size with every free cell a start and a goal; ``generated:FAMILY`` is seed 0.
 
     Raises:
@@ -413,10 +372,8 @@ def stream_map(family: str, seed: int, params: Optional[Params] = None) -> GridM
     """
     params = family_params(family) if params is None else params
     walls = generate(family, seed, params)
-    h, w = walls.shape
     height, width = params.max_shape
-    padded = np.ones((height, width), dtype=bool)
-    padded[:h, :w] = walls
+    padded = pad_obstacles(walls, height, width)
     cells = np.argwhere(~padded)  # [F, 2] row-major
     rng = SplitMix64(FAMILIES[family][0], seed, 0x737562)  # the subsets' own stream
     k = params.min_free
@@ -462,7 +419,7 @@ def summarize(maps: Iterable[np.ndarray]) -> dict[str, tuple[float, float]]:
     return {k: (float(np.mean([r[k] for r in rows])), float(np.std([r[k] for r in rows]))) for k in STAT_NAMES}
 
 
-def _main() -> None:  # python -m env.mazegen: the module docstring's table
+def _main() -> None:  # python -m env.mazegen: generated against validation statistics
     import os
 
     shared = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "maps")

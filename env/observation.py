@@ -1,84 +1,15 @@
-"""The agents' observation: 13 planes of ``m × m`` cells around each agent (SPEC §3.6).
+"""The agents' observation: NUM_CHANNELS planes of ``m × m`` cells around each agent (SPEC §3.6).
 
 ::
 
-    tables = make_observation_tables(env)          # once per map, on the host
-    obs = observe(env.params, state, tables)       # [N, 13, 11, 11] bfloat16, jitted
-    obs = observe_batch(env.params, states, tables)  # [B, N, 13, 11, 11] for B states
+    tables = make_observation_tables(env)            # once per map, on the host
+    obs = observe(env.params, state, tables)         # [N, NUM_CHANNELS, 11, 11] bfloat16, jitted
+    obs = observe_batch(env.params, states, tables)  # [B, N, NUM_CHANNELS, 11, 11] for B states
 
-The view of agent ``i`` at ``(r, c)`` covers rows ``r - m//2 .. r + m//2`` and columns
-``c - m//2 .. c + m//2``; view cell ``[a, b]`` is map cell ``(r - m//2 + a, c - m//2 + b)``, so
-the agent is at the centre ``[m//2, m//2]``, rows go down and columns right as on the map.
-
-Channels (all values in ``[-1, 1]``):
-
-====  =========================================================================================
- 0    obstacles: 1 on blocked cells; cells outside the map count as blocked.
- 1    own current goal: 1 at the goal cell when it is inside the view. Outside the view it is
-      *projected onto the view's border along the ray from the centre*: with the offset
-      ``(dr, dc) = goal - position`` and ``M = max(|dr|, |dc|) > m//2``, the marked view offset
-      is ``(sgn(dr) * round(|dr| * (m//2) / M), sgn(dc) * round(|dc| * (m//2) / M))``, rounding
-      halves away from zero (exact integer arithmetic). The larger offset lands on ``±m//2``,
-      so the mark is on the border ring: straight north of the agent → top-centre cell, far
-      south-east on the diagonal → bottom-right corner. An IDLE agent (no goal): empty plane.
- 2    own working state, a constant plane: IDLE 0, PICKING 0.5, DROPPING 1 (``mapf``/``lmapf``
-      agents are DROPPING throughout, so 1).
- 3    other agents' positions: 1 where another agent stands (the centre is the viewer: 0).
- 4    other agents' goals inside the view: 1 where the goal of at least one *other* agent is
-      (the viewer's own goal counts only if another agent shares it); IDLE agents have none.
- 5    other agents' working states at their positions (IDLE 0, PICKING 0.5, DROPPING 1).
- 6    own predicted path: 1 on the cells at ``t+1 .. t+m//2`` of its shortest path
-      (:func:`env.paths.predict_paths`, the shared tie-break). The prediction stays put on the
-      goal, so an agent on its goal, an IDLE agent or one that cannot reach its goal marks its
-      own (centre) cell. The path never leaves the view (``m//2`` moves from the centre).
- 7–9  other agents' predicted positions at ``t+1``, ``t+2``, ``t+3`` (the same predictions,
-      ignoring other agents): 1 where at least one other agent is predicted to be.
- 10   corridor cells: ``delta_row`` between that corridor's endpoints, normalised;
- 11   corridor cells: ``delta_col``. ``delta = (endpoint 1 - endpoint 0) / (length - 1)``,
-      endpoint 0 the row-major-first endpoint, ``length - 1`` the moves between the endpoints
-      along the corridor; see :func:`env.corridor_tables.corridor_deltas`. 0 off corridors.
- 12   corridor blocked: 1 on every cell of a corridor ``K`` (chain cells, not endpoints) that is
-      blocked for the viewer (defined below); 0 elsewhere.
-====  =========================================================================================
-
-Corridors are :func:`env.analysis.find_corridors`'s: maximal chains of cells with exactly two
-free neighbours; "inside a corridor" means on one of its chain cells. Channel 12, exactly:
-
-* *heading* of an agent inside corridor ``K``: the direction along ``K`` of its predicted next
-  move (the first move of its shortest path): +1 towards endpoint 1, -1 towards endpoint 0,
-  0 when it stays (on its goal, IDLE, or no path); see :mod:`env.corridor_tables`;
-* the viewer's *direction through* ``K``: the direction along ``K`` of its predicted moves
-  (``t -> t+1`` up to ``t+m//2 - 1 -> t+m//2``) that move inside, into or out of ``K``; 0 when
-  none of them does (its path within that horizon does not use ``K``, or it stays in ``K``);
-* ``K`` is blocked when the viewer's direction ``d != 0`` and another agent inside ``K`` (anywhere
-  along it, also beyond the view) has heading ``-d`` or 0 (an agent that stays will not clear
-  the corridor); when ``d == 0``, ``K`` is blocked when another agent is inside it.
-
-Implementation (no Python loop over agents; N-sized scatters and per-view-cell elementwise
-work). Each step the agents are rasterised once into a padded *map word* per map cell (an
-``int32`` of bit fields: obstacle, occupant and its phase, saturated counts of goals and of
-predicted positions at t+1..t+3, and per-corridor facts: someone inside heading -1 or 0, +1 or
-0, how many inside), each fact at the bit its channel's code takes in the output. One gather
-crops every viewer's window of the map word, the corridor ids and the corridor deltas
-(``[N, 3, m, m]``). The viewer's own marks (its goal, projected and exact, its predicted cells)
-are bit planes built without a scatter (:func:`_marks`), and "another agent" becomes
-``high | (low & ~own)`` on all count fields at once, so a view cell's 11 coded channels come out
-of a few whole-word operations as one ``int32`` code word (2 bits per channel). A final pass
-writes the ``[N, 13, m*m]`` output from the code words and the delta bit patterns; see
-:func:`_in_own_loop` for the XLA:CPU fusion decisions this sidesteps (worth 3–10x).
-
-Output dtype: ``bfloat16`` by default. Every value of channels 0–9 and 12 is exactly one of
-0, 0.5, 1, which bfloat16 represents exactly; channels 10–11 are ratios ``k / (length - 1)``,
-rounded to bfloat16's 8 significant bits (relative error below 0.4%, far below what a conv
-layer resolves; exactly 0, ±0.5 and ±1 for straight and one-cell corridors). It halves the
-memory of rollout buffers against float32 (a ``T × B × N × 13 × 11 × 11`` buffer dominates a
-training program's memory) and the bytes the final pass writes: on this project's 2-core CPU,
-256 agents on the 33x46 POGEMA warehouse, about 230 µs per environment in bfloat16 against
-360 µs in float32. The values are built as integer bit patterns and bit-cast, so no float
-arithmetic is done in either. ``uint8`` would halve the bytes again but needs a scale and an
-offset for the signed channels 10–11 that every consumer would have to undo. Pass
-``dtype=jnp.float32`` (or ``jnp.float16``) for another float type; :func:`observe_scalars` is
-an optional small vector beside the planes.
+Agent ``i`` at ``(r, c)`` sees view cell ``[a, b]`` = map cell ``(r - m//2 + a, c - m//2 + b)``:
+it sits at the centre ``[m//2, m//2]``, rows go down and columns right as on the map. Values
+are in ``[-1, 1]``; :func:`observe` documents every channel (:data:`CHANNEL_NAMES` names them).
+:func:`observe_scalars` is an optional small vector beside the planes.
 """
 
 from __future__ import annotations
@@ -97,8 +28,11 @@ from env.paths import distance_to_goal, predict_paths
 from env.types import DROPPING, EnvParams, EnvState
 
 NUM_CHANNELS = 13
+"""Observation planes per agent: the channel axis of ``[..., NUM_CHANNELS, m, m]``."""
 DEFAULT_FOV = 11
+"""Default side ``m`` of the square view, in cells."""
 NUM_SCALARS = 4
+"""Length of the :func:`observe_scalars` vector per agent."""
 
 CHANNEL_NAMES = (
     "obstacles",
@@ -115,16 +49,14 @@ CHANNEL_NAMES = (
     "corridor delta col",
     "corridor blocked",
 )
-"""Short names of the 13 channels, in order (for plots and reports)."""
+"""Short names of the NUM_CHANNELS channels, in order (for plots and reports)."""
 
-# The *code word* of a view cell holds a 2-bit code per coded channel (0, 1, 2 mean 0, 0.5, 1):
-# channel ch in bits 2ch (low) and 2ch + 1 (high); a binary channel's 1 is the high bit. The
-# corridor-delta channels 10 and 11 are not coded (their slots, bits 20–23, are free).
-# The *map word* of a padded map cell, rasterised once per step, puts every fact at the bit of
-# the code word it becomes, so that a viewer turns map words into code words with a handful of
-# whole-word operations (SWAR). Counts are coded "exactly one" (low bit) / "two or more" (high
-# bit): "another agent than the viewer" is then high | (low & ~viewer's own mark), on every
-# count channel at once.
+# Each step the agents are rasterised once into a padded int32 *map word* per map cell; one
+# gather crops every viewer's window, and whole-word operations (SWAR) turn it into a view
+# cell's *code word*: 2 bits per channel ch at bits 2ch, 2ch + 1 (0, 1, 2 mean 0, 0.5, 1; a
+# binary channel's 1 is the high bit; the delta channels' slots, bits 20–23, hold corridor
+# facts). Every map-word fact sits at the bit it becomes; counts are "exactly one" (low bit) /
+# "two or more" (high bit), so "another agent" is high | (low & ~own mark) on all at once.
 _B_OBST = 1 << 1  # channel 0: obstacle, or outside the map
 _B_OWN_GOAL = 1 << 3  # channel 1 (a viewer mark)
 _S_OWN_PHASE = 4  # channel 2: shift of the viewer's phase code
@@ -219,7 +151,7 @@ def phase_value(phases: jax.Array) -> jax.Array:
 
 
 def project_to_view(offsets: jax.Array, half: int) -> jax.Array:
-    """Projects offsets onto the ``(2 half + 1)``-square view (channel 1's rule).
+    """Projects offsets onto the ``(2 half + 1)``-square view (channel 1's rule, exact integers).
 
     Args:
       offsets: ``[..., 2]`` int32 ``(dr, dc)`` from the viewer to a cell.
@@ -267,18 +199,16 @@ def _marks(rows: jax.Array, cols: jax.Array, bits, m: int) -> jax.Array:
 def _in_own_loop(pred: jax.Array, fn, *args):
     """``fn(*args)``, computed by a loop of its own over its operands' buffers (XLA:CPU only).
 
-    Three fusion decisions of XLA:CPU cost the observation 3–10x together and no public knob
-    changes them: it fuses the map-word computation into the window gather (recomputing it for
+    XLA:CPU would fuse the map-word computation into the window gather (recomputing it for
     every view cell that reads a map cell), the per-view-cell computation into the output loop
-    (repeating it for each of the 13 channels), and the final ``[N, 13, m*m] -> [N, 13, m, m]``
-    reshape into that loop, which then runs over an ``m``-long inner axis that vectorises
-    badly. It drops optimisation barriers on CPU, but never fuses across a conditional: the
-    operands of ``lax.cond`` are materialised, its branch is compiled on its own, and a reshape
-    of its result is a free bitcast. ``pred`` must be true at run time (the other branch returns
-    zeros); it is a traced value so that XLA cannot fold the conditional away. Under ``vmap``
-    with a batched ``pred`` the conditional becomes a select: still correct, only slower. On
-    other backends (GPU, TPU) a conditional costs a predicate round trip to the host, so ``fn``
-    is called directly there.
+    (repeating it per channel), and the final ``[N, NUM_CHANNELS, m*m] -> [N, NUM_CHANNELS, m,
+    m]`` reshape into that loop (a badly vectorising ``m``-long inner axis); no public knob
+    stops it, and it drops optimisation barriers on CPU. It never fuses across a conditional:
+    the operands of ``lax.cond`` are materialised, its branch is compiled on its own, and a
+    reshape of its result is a free bitcast. ``pred`` must be true at run time (the other branch
+    returns zeros); it is traced so that XLA cannot fold the conditional away. Under ``vmap``
+    with a batched ``pred`` the conditional becomes a select (correct, slower). On GPU/TPU a
+    conditional costs a predicate round trip to the host, so ``fn`` is called directly there.
     """
     if jax.default_backend() != "cpu":
         return fn(*args)
@@ -306,21 +236,61 @@ def observe(
     fov: int = DEFAULT_FOV,
     dtype=jnp.bfloat16,
 ) -> jax.Array:
-    """The 13-channel observation of every agent (see the module docstring for the channels).
+    """The NUM_CHANNELS-plane observation of every agent.
 
-    Pure and jitted (``fov`` and ``dtype`` are static: one compilation per value and shape);
-    ``jax.vmap`` over ``state`` (and ``params``/``tables`` of same-shaped maps) batches it.
+    Channels (``o[i, ch]``, values in ``[-1, 1]``; "other" never counts the viewer itself):
+
+    ====  ======================================================================================
+     0    obstacles: 1 on blocked cells and on cells outside the map.
+     1    own current goal: 1 at the goal cell when it is in view; else *projected onto the
+          border ring* along the ray from the centre (:func:`project_to_view`): straight north
+          -> top-centre cell, far south-east on the diagonal -> bottom-right corner. IDLE
+          (no goal): empty.
+     2    own working state, a constant plane: IDLE 0, PICKING 0.5, DROPPING 1 (``mapf`` /
+          ``lmapf`` agents are DROPPING throughout).
+     3    other agents' positions: 1 where another agent stands.
+     4    other agents' goals in view: 1 where at least one other agent's goal is (the
+          viewer's own goal counts only if another agent shares it); IDLE agents have none.
+     5    other agents' working states at their positions (IDLE 0, PICKING 0.5, DROPPING 1).
+     6    own predicted path: 1 on its cells at ``t+1 .. t+m//2`` (:func:`env.paths.predict_paths`,
+          the shared tie-break; it stays put on the goal, so an agent on its goal, IDLE or
+          with no path marks its own centre cell).
+     7–9  other agents' predicted positions at ``t+1``, ``t+2``, ``t+3`` (the same predictions,
+          ignoring other agents): 1 where at least one other agent is predicted.
+     10   corridor cells: ``delta_row`` of that corridor's endpoints, normalised;
+     11   corridor cells: ``delta_col``; ``delta = (endpoint 1 - endpoint 0) / (length - 1)``
+          (:func:`env.corridor_tables.corridor_deltas`). 0 off corridors.
+     12   corridor blocked: 1 on every chain cell of a corridor ``K`` blocked for the viewer.
+    ====  ======================================================================================
+
+    Corridors are :func:`env.analysis.find_corridors`'s; "inside" means on a chain cell.
+    Channel 12: the *heading* of an agent inside ``K`` is the direction along ``K`` of its
+    predicted next move (+1 towards endpoint 1, -1 towards endpoint 0, 0 when it stays; see
+    :mod:`env.corridor_tables`); the viewer's *direction through* ``K`` is the direction of its
+    predicted moves ``t -> t+1 .. t+m//2-1 -> t+m//2`` that move inside, into or out of ``K``
+    (0 when none does). ``K`` is blocked when that direction ``d != 0`` and another agent inside
+    ``K`` (anywhere along it, also out of view) heads ``-d`` or 0, or when ``d == 0`` and another
+    agent is inside ``K``.
+
+    Pure and jitted (``fov``, ``dtype`` static); ``jax.vmap`` over ``state`` (and
+    ``params``/``tables`` of same-shaped maps) batches it.
 
     Args:
       params: map constants, built with ``distances`` (the predicted paths need them).
       state: :class:`EnvState` of one environment (``positions [N, 2]``, ``goals [N]``, ...).
       tables: :func:`make_observation_tables` of the same map.
       fov: m, the view's side in cells; odd, >= 3.
-      dtype: output dtype, a 16- or 32-bit float (default bfloat16; see the module docstring).
+      dtype: a 16- or 32-bit float. The default bfloat16 is exact for channels 0–9 and 12
+        (values 0, 0.5, 1); channels 10–11 are ratios ``k / (length - 1)`` rounded to 8
+        significant bits (exactly 0, ±0.5, ±1 for straight and one-cell corridors). It halves
+        the memory of ``T × B × N × NUM_CHANNELS × m × m`` rollout buffers against float32
+        (uint8 would need a scale and offset for the signed channels 10–11). Values are built
+        as integer bit patterns and bit-cast (no float arithmetic).
     Returns:
-      ``[N, 13, m, m]`` of ``dtype``, values in ``[-1, 1]``.
+      ``[N, NUM_CHANNELS, m, m]`` of ``dtype``, values in ``[-1, 1]``.
     Raises:
-      InputError: ``fov`` even or below 3, or a non-float ``dtype`` (at trace time).
+      InputError: ``fov`` even or below 3, a non-float ``dtype``, or ``params`` without
+        distances (at trace time).
     """
     m = check_fov(fov)
     uint, (_, p_half, p_one) = _value_bits(dtype)
@@ -444,9 +414,8 @@ def observe(
     first_delta = 2  # planes: word, corridor id, then the delta bit patterns
 
     def decode(code_word, win):
-        # One pass writes the output: channel ch reads its 2-bit code or a delta. The bit
-        # patterns are built in integers (0, 0.5, 1 from the code without a select) and bit-cast
-        # once, so the loop does no float arithmetic.
+        # One pass: channel ch reads its 2-bit code or a delta, as integer bit patterns
+        # (0, 0.5, 1 without a select) bit-cast once: no float arithmetic in the loop.
         code_word = code_word.reshape(n, 1, mm)
         deltas = win.reshape(n, win.shape[1], mm)[:, first_delta:]
         ch = jnp.arange(NUM_CHANNELS, dtype=jnp.int32)[None, :, None]
@@ -457,14 +426,14 @@ def observe(
         else:
             delta = jnp.where(ch == _DELTA_ROW, deltas[:, :1], deltas[:, 1:2])
         value = jnp.where((ch == _DELTA_ROW) | (ch == _DELTA_COL), delta, value)
-        return jax.lax.bitcast_convert_type(value.astype(uint), dtype)  # [N, 13, m*m]
+        return jax.lax.bitcast_convert_type(value.astype(uint), dtype)  # [N, NUM_CHANNELS, m*m]
 
     return _in_own_loop(always, decode, code_word, win).reshape(n, NUM_CHANNELS, m, m)
 
 
 def observe_batch(params: EnvParams, states: EnvState, tables: ObservationTables, fov: int = DEFAULT_FOV,
                   params_axis: int | None = None, dtype=jnp.bfloat16) -> jax.Array:
-    """:func:`observe` over a batch of environments: ``[B, N, 13, m, m]``.
+    """:func:`observe` over a batch of environments: ``[B, N, NUM_CHANNELS, m, m]``.
 
     The one binding of the observation that training, evaluation, the rollout engine
     (:mod:`env.rollout`) and :class:`env.wrappers.ObservationWrapper` use. The map's ``tables``

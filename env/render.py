@@ -1,30 +1,19 @@
 """Rendering of states and trajectories: text, PNG pictures and GIF animations (SPEC §3.7).
 
-Everything here runs on the host, outside jit (as Jumanji's ``robot_warehouse`` viewer): it
-reads device arrays once with ``numpy.asarray`` and draws with numpy and pillow. Pillow is
-imported inside the image functions, so the core install needs neither pillow nor matplotlib;
-without pillow they raise :class:`env.errors.InputError` saying how to get it.
+::
 
-A *trajectory* is either a sequence of :class:`env.types.EnvState` (one per step) or one
-``EnvState`` whose leaves carry a leading time axis ``[T, ...]`` (what ``lax.scan`` stacks).
+    print(render_text(env, state))
+    save_gif(env, states, "run.gif")          # states: a list of EnvState, or one [T, ...] EnvState
 
-Colours (RGB) and glyphs (text):
+Everything runs on the host, outside jit: device arrays are read once with ``numpy.asarray``
+and drawn with numpy and pillow. Pillow is imported inside the image functions (without it they
+raise :class:`env.errors.InputError` saying how to get it). A *trajectory* is a sequence of
+:class:`env.types.EnvState` or one ``EnvState`` with a leading time axis ``[T, ...]``.
 
-=============  ===============  =====
-what           colour           text
-=============  ===============  =====
-obstacle       dark grey        ``#``
-free cell      near white       ``.``
-pickup cell    pale yellow      ``.``
-drop-off       pale green       ``.``
-IDLE agent     grey             ``I``
-PICKING agent  orange           ``P``
-DROPPING agent blue             ``D``
-goal           diamond outline  ``p`` / ``d`` (owner PICKING / DROPPING), ``*`` several owners
-trail          small squares    —
-=============  ===============  =====
-
-An agent's colour is its phase's; ``mapf``/``lmapf`` agents are DROPPING throughout, so blue.
+Colours (text glyphs): obstacle dark grey (``#``); free cell near white, pickup pale yellow,
+drop-off pale green (``.``); agents by working state: IDLE grey (``I``), PICKING orange (``P``),
+DROPPING blue (``D``; every ``mapf``/``lmapf`` agent); goals as diamond outlines (``p`` / ``d``
+by the owner's state, ``*`` several owners); trails as small squares.
 """
 
 from __future__ import annotations
@@ -122,7 +111,7 @@ def render_text(env_or_params, state: EnvState, *, agent_list: Optional[bool] = 
       state: one environment's :class:`EnvState`.
       agent_list: also list every agent (position, phase, goal); default: when N <= 16.
     Returns:
-      ``str``: ``t=...`` header line, H rows of W glyphs (see the module table; an agent hides
+      ``str``: ``t=...`` header line, H rows of W glyphs (see the module docstring; an agent hides
       a goal under it), the legend line, then the agent list if any. No trailing newline.
     """
     hmap = _HostMap(env_or_params)
@@ -355,14 +344,18 @@ def save_gif(
 
 
 def render_observation(obs, *, cell: int = 12, gap: int = 2):
-    """One agent's observation as a picture: the 13 channels side by side.
+    """One agent's observation as a picture: its channels side by side.
 
     Args:
-      obs: ``[13, m, m]`` (one agent of :func:`env.observation.observe`).
+      obs: ``[C, m, m]``, e.g. one agent of :func:`env.observation.observe`
+        (``C = NUM_CHANNELS``).
       cell: pixels per view cell; gap: pixels between channels.
     Returns:
-      ``PIL.Image.Image`` RGB, ``13 m cell + 12 gap`` wide: values in ``[0, 1]`` in grey (1 =
-      black), negative values (channels 10–11) in red, the centre cell outlined.
+      ``PIL.Image.Image`` RGB, ``C m cell + (C - 1) gap`` pixels wide and ``m cell`` high:
+      values in ``[0, 1]`` in grey (1 = black), negative values (channels 10–11) in red, the
+      centre cell outlined.
+    Raises:
+      ValueError: ``obs`` is not ``[C, m, m]``.
     """
     Image, ImageDraw = _pil()
     obs = np.asarray(obs, np.float32)

@@ -1,21 +1,11 @@
 """Rewards (SPEC §3.5), as pure functions of one step's events.
 
-Per agent per step:
-
-* ``config.step_penalty`` (-0.3) for moving or staying;
-* ``config.collision_penalty`` (-2) more when its move was ``blocked`` (refused: obstacle, map
-  edge, vertex or swap conflict);
-* on reaching a goal, by ``config.goal_reward``: ``split`` pays +5 for a pickup and +5 for a
-  drop-off, ``final`` pays 0 for a pickup and +10 for a drop-off. A ``mapf``/``lmapf`` goal is
-  a final goal: it is worth the drop-off reward.
-
-That is the *individual* reward R_i; ``config.reward_mode`` then shapes what each agent is
-trained on: ``individual`` (R_i), ``global`` (every agent gets the *mean* of R_j over agents, so
-the reward scale does not grow with ``num_agents``) or ``partial``
-(``alpha R_i + (1 - alpha) sum_{j != i} R_j``, the paper's formula, ``alpha = config.reward_alpha``).
-
-Everything is float32 ``[num_agents]`` (``[N]``); add leading axes by ``jax.vmap``. The
-composition :func:`step_rewards` is exactly what :meth:`env.Environment.step` returns.
+The *individual* reward R_i of an agent per step is ``config.step_penalty`` (moving or
+staying), plus ``config.collision_penalty`` when its move was ``blocked``, plus the goal reward
+of ``config.goal_reward`` (:data:`GOAL_REWARD_VALUES`; a ``mapf``/``lmapf`` goal is worth the
+drop-off reward). ``config.reward_mode`` then shapes what each agent is trained on
+(:func:`shape_rewards`). Everything is float32 ``[N]``; add leading axes by ``jax.vmap``.
+:func:`step_rewards` is exactly what :meth:`env.Environment.step` returns.
 """
 
 from __future__ import annotations
@@ -27,8 +17,8 @@ import jax.numpy as jnp
 
 from env.types import EnvConfig
 
-# (pickup, drop-off) reward of each ``EnvConfig.goal_reward`` scheme.
 GOAL_REWARD_VALUES = {"split": (5.0, 5.0), "final": (0.0, 10.0)}
+"""(pickup, drop-off) reward of each ``EnvConfig.goal_reward`` scheme."""
 
 
 def pickup_reward(config: EnvConfig) -> float:
@@ -70,8 +60,9 @@ def individual_rewards(config: EnvConfig, blocked: jax.Array, goal_reward: jax.A
 def shape_rewards(config: EnvConfig, individual: jax.Array) -> jax.Array:
     """The reward each agent is trained on, from the individual rewards ``[N]`` float32.
 
-    ``individual``: R_i; ``global``: mean_j R_j for every agent; ``partial``:
-    ``alpha R_i + (1 - alpha) (sum_j R_j - R_i)``. Returns ``[N]`` float32.
+    ``individual``: R_i; ``global``: mean_j R_j for every agent (the scale does not grow with
+    N); ``partial`` (the paper's formula): ``alpha R_i + (1 - alpha) (sum_j R_j - R_i)``,
+    ``alpha = config.reward_alpha``. Returns ``[N]`` float32.
     """
     if config.reward_mode == "individual":
         return individual

@@ -16,7 +16,7 @@ A policy is three things (all batched over the B environments):
 * ``init(keys [B]) -> state``: its per-environment state of fresh episodes (``()`` if none);
 * ``act(params, env_params, env_states, obs, state, keys, params_axis) -> (actions [B, N],
   state, extras)``: ``params`` are its own (network weights, or ``None``), ``obs`` is
-  ``[B, N, 13, m, m]`` or ``None``, ``keys`` the step's two policy keys (see below), and
+  ``[B, N, NUM_CHANNELS, m, m]`` or ``None``, ``keys`` the step's two policy keys (see below), and
   ``extras`` a dict of per-step arrays (log-probs, values, decoding order, expert labels...)
   that the engine hands to ``emit``.
 
@@ -106,7 +106,7 @@ class StepRecord:
 
     state: EnvState  # [B] states the policy acted in
     policy_state: Any  # [B] policy states before the step
-    obs: Optional[jax.Array]  # [B, N, 13, m, m] the observation acted on, or None
+    obs: Optional[jax.Array]  # [B, N, NUM_CHANNELS, m, m] the observation acted on, or None
     actions: jax.Array  # [B, N] int32 joint actions
     rewards: jax.Array  # [B, N] float32
     done: jax.Array  # [B] bool episode ended with this step (terminated | truncated)

@@ -1,16 +1,15 @@
 """Goal bookkeeping of the three task modes (SPEC §3.3), as pure functions of the state.
 
-* ``mapf``: the goal never changes.
-* ``lmapf``: on arrival a new goal is drawn uniformly from the goal set, excluding the cell the
-  agent stands on, with the step's key; or, when the instance has goal sequences, the next
-  entry of the agent's sequence is taken (cyclically, as POGEMA does when a sequence runs out).
-* ``mapd``: orders ``(pickup, drop-off)`` come from a seeded stream (order ``k`` is a pure
-  function of the episode's order key and ``k``) or from an order file; free agents, ranked by
-  index, take consecutive released orders. An exhausted stream leaves agents IDLE.
+* ``mapf``: the goal never changes (like POGEMA's ``on_target: nothing``).
+* ``lmapf``: on arrival the next goal at once (``on_target: restart``): drawn uniformly from
+  the goal set except the current cell, or the next entry of the instance's goal sequence
+  (cyclically, as POGEMA).
+* ``mapd``: orders ``(pickup, drop-off)`` from a seeded stream (order ``k`` a pure function of
+  the episode's order key and ``k``) or an order file; free agents, by index, take consecutive
+  released orders; without one an agent stays IDLE.
 
-One step's bookkeeping, after the move: :func:`reached_goals` (who stands on its goal), then
-:func:`advance` (the task's goal update, returning the step's :class:`GoalEvents`, which the
-rewards and the info are computed from), then :func:`termination`.
+After the move: :func:`reached_goals`, then :func:`advance` (returning the step's
+:class:`GoalEvents`, which rewards and info come from), then :func:`termination`.
 """
 
 from __future__ import annotations
@@ -35,10 +34,8 @@ def _mix32(x: jax.Array) -> jax.Array:
 def sample_new_goals(key: jax.Array, params: EnvParams, current: jax.Array) -> jax.Array:
     """``[N]`` goal ids drawn uniformly from the goal set, never the current goal ``[N]``.
 
-    Every agent needs a candidate every step (only the ones that arrived use it), so drawing
-    N values from the JAX PRNG per step would dominate the step's cost. Instead one 32-bit
-    word is drawn from ``key`` and mixed with each agent's index by a counter-based hash;
-    the modulo bias is below G / 2^32.
+    One 32-bit word is drawn from ``key`` and mixed with each agent's index by a counter-based
+    hash (N PRNG draws per step would dominate its cost); the modulo bias is below G / 2^32.
     """
     g = params.goal_cells.shape[0]
     if g == 1:

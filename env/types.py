@@ -5,10 +5,9 @@ holds the map constants as device arrays, built once per map; ``EnvState`` is th
 state. Both are pytrees, so ``jax.vmap`` over states (and over params of same-shaped maps)
 gives batched environments.
 
-Names used across :mod:`env`: N = ``num_agents`` (shapes ``[N]``, ``[N, 2]``); ``key`` is a
-JAX PRNG key; ``blocked`` (``[N]`` bool) marks the moves refused in one step (obstacle, map
-edge, vertex or swap conflict); ``collisions`` is the count of blocked moves (the
-``EnvState`` counter and the ``collisions`` metric).
+Names used across :mod:`env`: N = ``num_agents``; ``key`` a JAX PRNG key; ``blocked`` (``[N]``
+bool) the moves refused in one step (obstacle, map edge, vertex or swap conflict);
+``collisions`` the count of blocked moves (the ``EnvState`` counter and the metric).
 """
 
 from __future__ import annotations
@@ -60,14 +59,12 @@ class EnvConfig:
       order_rate: seeded MAPD order stream: new orders released per step (fractions
         accumulate); 0 releases an unlimited backlog, so a free agent always finds an order.
       initial_orders: seeded stream with ``order_rate > 0``: orders released at step 0.
-      max_goal_cells: bound on the goal set of ``mapf``/``lmapf`` with sampled goals (the
-        ``[G, H, W]`` distance table grows with G: every free cell of a 300x300 room is 30 GiB).
-        0 keeps every goal-eligible cell (G = all of them). A positive value, when the map has
-        more eligible cells, keeps that many, spread evenly over the map by a fixed rule
-        (:func:`env.analysis.spread_cells`: a stride along a Hilbert curve), so a map and a value
-        always give the same goal set. Instances with their own goals and ``mapd`` ignore it.
-        ``mapf`` needs it to be 0 or at least ``num_agents`` (one distinct goal per agent);
-        that is checked where the goal set is built (:class:`env.environment.Environment`).
+      max_goal_cells: bound G on the goal set of ``mapf``/``lmapf`` with sampled goals (the
+        ``[G, H, W]`` distance table grows with G). 0 keeps every goal-eligible cell; a positive
+        value keeps that many, spread evenly by a fixed rule (:func:`env.analysis.spread_cells`),
+        so a map and a value always give the same goal set. Instances with their own goals and
+        ``mapd`` ignore it; ``mapf`` needs 0 or at least ``num_agents`` (checked by
+        :class:`env.environment.Environment`).
     """
 
     num_agents: int = 8

@@ -1,28 +1,14 @@
 """A parametric warehouse map generator and the paper's warehouse presets (SPEC §3.1).
 
-A warehouse here is a rectangular storage area of shelf blocks separated by aisles, ringed by a
-free border aisle, optionally walled, with drop-off stations on the map border:
+::
 
-* shelf blocks are ``shelf_depth × shelf_length`` rectangles of shelf cells (obstacles);
-* blocks stand in ``block_rows`` rows of ``block_cols`` blocks; between two rows of blocks runs
-  an aisle ``aisle_width`` cells wide (width 1 = a single-file corridor along the shelves),
-  between two blocks of one row a cross aisle ``cross_aisle_width`` cells wide;
-* ``layout`` orients the storage area: ``rows`` (aisles run left–right), ``columns`` (the rows
-  layout transposed, aisles top–bottom) or ``zones`` (a ``zone_grid`` of storage zones split by
-  ``zone_aisle_width`` main aisles, oriented as a checkerboard of rows and columns zones);
-* seedable variation: each block is removed with ``remove_prob`` (an open floor patch) and each
-  cross aisle between two blocks of a row is closed with ``merge_prob`` (a longer shelf);
-* ``stations`` drop-off stations sit on the sides of the map named in ``station_sides``,
-  evenly spaced; with ``wall`` a station is a cell cut into the wall (a bay off the border
-  aisle), without it a cell of the outermost free ring.
+    grid_map = generate(WarehouseSpec(block_rows=4, stations=4), seed=0)
+    grid_map = make_preset("warehouse_small")          # a named spec of PRESETS
 
-Pickup cells are the free cells 4-adjacent to a shelf (where a robot stands to pick), drop-offs
-the stations. Every free cell is connected: variation keeps at least one cross aisle of each
-block row open, and if a spec's floor still falls apart only its largest component is kept.
-
-Presets (:data:`PRESETS`) are named :class:`WarehouseSpec` values tuned so that each map's
-ρ_e, ρ_t, v_e and l_corr are within a few percent of the paper's table (see
-``tests/test_warehouse.py`` for the check and the module's ``PRESET_TARGETS``).
+A warehouse is a storage area of shelf blocks (obstacles) separated by aisles, ringed by a
+free border aisle, optionally walled, with drop-off stations on the map border
+(:class:`WarehouseSpec` has the knobs). Pickup cells are the free cells 4-adjacent to a shelf,
+drop-offs the stations. Every free cell is connected: only the largest floor component is kept.
 """
 
 from __future__ import annotations
@@ -52,14 +38,19 @@ class WarehouseSpec:
       cross_aisle_width: width of the cross aisles between two blocks of one row.
       border_width: width of the free aisle ringing the storage area.
       wall: an obstacle frame around the whole map (stations are bays cut into it).
-      layout: ``rows``, ``columns`` or ``zones`` (see the module docstring).
+      layout: ``rows`` (aisles run left–right), ``columns`` (``rows`` transposed: aisles
+        top–bottom) or ``zones`` (a ``zone_grid`` of storage zones split by main aisles,
+        oriented as a checkerboard of rows and columns zones).
       zone_grid: ``(zone rows, zone cols)`` of the ``zones`` layout; each zone has the
         footprint of a rows zone of ``block_rows × block_cols`` blocks.
       zone_aisle_width: width of the main aisles between zones (``zones`` layout).
-      stations: number of drop-off stations.
+      stations: number of drop-off stations, evenly spaced on ``station_sides``; with ``wall``
+        a station is a bay cut into the wall off the border aisle, without it a cell of the
+        outermost free ring.
       station_sides: sides of the map carrying stations, split among them evenly.
-      merge_prob: probability that the cross aisle between two neighbouring blocks is closed.
-      remove_prob: probability that a shelf block is left out.
+      merge_prob: probability (seeded) that the cross aisle between two neighbouring blocks
+        is closed (a longer shelf); at least one cross aisle per block row stays open.
+      remove_prob: probability (seeded) that a shelf block is left out (an open floor patch).
     """
 
     shelf_length: int = 10
@@ -291,15 +282,8 @@ PRESETS: dict[str, WarehouseSpec] = {
     ),
 }
 """Named warehouse specs; ``warehouse_tiny`` (a 7x11 map for tests and demos) is not one of the
-paper's maps. Measured against the paper's table (``separ map-info NAME``)::
-
-    preset           size    free   rho_e            rho_t           v_e            l_corr
-    warehouse_small  50x84   1424   0.00375 (-1.3%)  0.3390 (+1.3%)  0.786 (+1.1%)  14.82 (+0.9%)
-    warehouse_large  73x93   1369   0.00303 (+1.0%)  0.2016 (-2.1%)  1.637 (-0.2%)  13.23 (-0.1%)
-    warehouse_huge   93x99   2085   0.00200 (+0.1%)  0.2265 (+1.4%)  2.207 (-0.6%)  11.76 (+0.1%)
-    warehouse_huge2  93x99   2355   0.00178 (-1.3%)  0.2558 (+3.2%)  2.201 (-2.5%)  11.36 (+0.1%)
-    warehouse_huge3  75x129  2897   0.00154 (+2.8%)  0.2994 (+2.5%)  2.165 (-4.2%)   7.08 (+4.8%)
-"""
+paper's maps. The others reproduce the paper's ρ_e, ρ_t, v_e and l_corr (:data:`PRESET_TARGETS`)
+within 5% (``separ map-info NAME`` prints a preset's numbers; ``tests/test_warehouse.py``)."""
 
 PRESET_SEEDS: dict[str, int] = {}
 """Variation seed of each preset (0 when absent)."""

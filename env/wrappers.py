@@ -6,7 +6,7 @@ expert, dynamics benchmarks) never pay for it; this wrapper adds
 :func:`env.observation.observe` for code that wants gym-style tuples::
 
     wrapped = ObservationWrapper(Environment(grid_map, config), fov=11)
-    obs, state = wrapped.reset(key)                                  # obs [N, 13, 11, 11]
+    obs, state = wrapped.reset(key)                        # obs [N, NUM_CHANNELS, 11, 11]
     obs, state, reward, done, info = wrapped.step(key, state, actions)
 
 Both are pure and jittable, and vmap over keys/states. With ``auto_reset=True`` a step that
@@ -48,7 +48,7 @@ class ObservationWrapper:
 
     def observe(self, state: EnvState, params: Optional[EnvParams] = None,
                 tables: Optional[ObservationTables] = None) -> jax.Array:
-        """``[N, 13, m, m]`` observation of ``state`` (:func:`env.observation.observe`, the same
+        """``[N, NUM_CHANNELS, m, m]`` observation of ``state`` (:func:`env.observation.observe`, the same
         function training and evaluation use). ``params``/``tables`` default to this map's;
         pass them to a jitted caller as arguments to keep them out of its program."""
         params = self.env.params if params is None else params
@@ -57,7 +57,7 @@ class ObservationWrapper:
 
     def reset(self, key: jax.Array, params: Optional[EnvParams] = None,
               tables: Optional[ObservationTables] = None) -> tuple[jax.Array, EnvState]:
-        """``(obs [N, 13, m, m], state)`` of a fresh episode."""
+        """``(obs [N, NUM_CHANNELS, m, m], state)`` of a fresh episode."""
         state = self.env.reset(key, params)
         return self.observe(state, params, tables), state
 

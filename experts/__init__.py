@@ -1,1 +1,2 @@
-"""Jittable expert planners (PIBT) used as behaviour-cloning teachers and baselines."""
+"""The jittable planners (PIBT, PIBT with swap, LaCAM) as rollout policies, baselines and
+behaviour-cloning teachers, built by name through :mod:`experts.registry`."""

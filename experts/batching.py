@@ -1,18 +1,17 @@
-"""Running one compiled program over many maps: pad maps and stack their env constants.
+"""Running one compiled program over many maps: stack their env constants.
 
 A jitted rollout is compiled per shape of its inputs, and the shapes of
 :class:`env.types.EnvParams` depend on the map (``H, W``) and its goal set (``G``). To evaluate
-the expert on a suite of maps (the POGEMA mazes, the warehouse presets) with one compilation
-and one vmapped rollout, every map is padded with obstacles to a common ``H x W`` (the padding
-is never entered, so behaviour on the original cells is unchanged: a move off the original map
-and a move into the padding are both blocked moves) and the goal-set axes are padded to a
-common ``G`` by repeating goal 0 (padded entries are never referenced: goal ids index the
-original entries only).
+a planner on a suite of maps (the POGEMA mazes, the warehouse presets) with one compilation and
+one vmapped rollout, every map is padded with obstacles to a common ``H x W``
+(:func:`env.padding.pad_map`) and :func:`stack_params` pads the goal-set axes to a common ``G``
+by repeating goal 0 (padded entries are never referenced: goal ids index the original entries
+only)::
 
     grids = [pad_map(m, h, w) for m in maps]
     envs = [Environment(g, cfg, instance=inst) for g, inst in zip(grids, instances)]
     params = stack_params([e.params for e in envs])   # leading axis: one entry per map
-    jax.vmap(rollout)(params, keys)                    # any env of the list runs it
+    run = make_evaluation(envs[0], policy, params_axis=0)   # any env of the list runs it
 """
 
 from __future__ import annotations
@@ -23,26 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from env.maps import GridMap, make_map
 from env.types import EnvParams
-
-
-def pad_map(grid_map: GridMap, height: int, width: int) -> GridMap:
-    """``grid_map`` padded at the bottom and right with obstacles to ``height x width``.
-
-    Coordinates of the original cells are unchanged; pickups, drop-offs and the start/goal masks
-    carry over.
-    """
-    h, w = grid_map.obstacles.shape
-    if height < h or width < w:
-        raise ValueError(f"pad_map: cannot pad a {h}x{w} map to {height}x{width}")
-    pad = ((0, height - h), (0, width - w))
-    return make_map(
-        np.pad(grid_map.obstacles, pad, constant_values=True),
-        pickups=grid_map.pickups, dropoffs=grid_map.dropoffs,
-        start_mask=np.pad(grid_map.start_mask, pad), goal_mask=np.pad(grid_map.goal_mask, pad),
-        name=grid_map.name,
-    )
 
 
 def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
@@ -65,7 +45,7 @@ def _pad_columns(x: np.ndarray, cols: int) -> np.ndarray:
 def stack_params(params: Sequence[EnvParams]) -> EnvParams:
     """Stacks the constants of same-shaped maps into one batched :class:`EnvParams`.
 
-    The maps must share ``H x W`` (see :func:`pad_map`), the task and the agent count. Padded to
+    The maps must share ``H x W`` (see :func:`env.padding.pad_map`), the task and the agent count. Padded to
     the largest: the goal sets (never-read copies of goal 0), instance goal sequences (copies of
     the last goal; the valid lengths are kept, so cycling is unchanged) and, for instances with
     fixed starts, the unused random-start cells. Seeded MAPD order streams draw uniformly from

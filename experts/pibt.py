@@ -10,69 +10,13 @@ teacher (labels for any visited state, inside the training program) and a baseli
     actions, commit_order, expert = pibt.plan_with_order(env.params, state, expert)  # + [N] agents
 
 The algorithm is Kei18/pypibt's ``funcPIBT`` with the recursion replaced by an explicit stack in
-one ``lax.while_loop`` (no Python loop over agents under jit). Every choice that pypibt leaves
-to a random number generator is fixed here, deterministically, so that the numpy reference in
-``tests/pibt_reference.py`` reproduces it action for action:
-
-Priorities (highest plans first). Agents are ranked lexicographically by
-  1. working state: DROPPING (carrying an order; every agent in ``mapf``/``lmapf``) before
-     PICKING (heading to a pickup) before IDLE (no goal);
-  2. ``state.steps_since_goal``, the steps since the agent last reached a goal — except that an
-     agent standing on its goal counts 0 (in ``mapf`` an agent stays on its goal and the env's
-     counter keeps running; pypibt resets the priority while the agent is at its goal);
-  3. ``PIBTState.tiebreak``, a unique rank in ``0..N-1`` per agent (drawn by :func:`init`);
-     the priority is "steps + tiebreak / N", a total order, like pypibt's fractional initial
-     priority.
-The three are packed into one int32 key per agent (2 bits phase, then the steps, then
-``ceil(log2 N)`` bits of tie-break) and sorted as a single array, which is several times faster
-on CPU than an argsort or a lexsort. So the steps are capped at ``step_cap(N) =
-2**(29 - ceil(log2 N)) - 1`` (2**20 - 1 for 512 agents, 8191 for 65536): beyond the cap two
-agents of the same phase are ordered by their tie-break alone.
-
-Candidates of an agent (its 4 moves and staying; moves into obstacles or off the map dropped),
-tried in ascending order of the key
-  * agent with a goal: ``(distance of the cell to the goal, rank)``; on a 4-neighbour grid a
-    move changes the BFS distance by exactly ±1 (the grid graph is bipartite), so the distance
-    part is one of three classes — closer, stay, farther — and staying never ties with a move;
-  * IDLE agent (goal -1): staying first — an idle agent stays unless it is pushed; when pushed
-    (its own cell is then reserved by the pusher) its moves are ordered by
-    ``(cell is some agent's current goal, cell is a goal-set cell — a pickup or drop-off in
-    mapd —, cell is occupied now, rotation rank)``: it steps aside rather than onto the goal of
-    the agent pushing it, prefers to keep task cells free, and prefers empty cells, which do not
-    start a chain of further pushes.
-The rank breaks ties among moves of one class. Two rules, chosen by the static ``tiebreak``
-argument of :func:`plan` (and of :func:`plan_with_order`, :func:`candidate_keys`,
-:func:`candidates`):
-
-* ``"path"`` (default): among the *closer* moves of an agent with a goal, the lowest action
-  index wins (rank ``a - 1`` for LEFT 1 < RIGHT 2 < UP 3 < DOWN 4) — the tie-break of the
-  observation's shortest-path channel (:func:`env.paths.shortest_path_action`), so an
-  unobstructed agent moves exactly as that channel predicts and a policy can learn PIBT's
-  labels from what it sees. Every other class (the stay and farther classes, an idle agent's
-  moves) keeps the rotation rank below: those moves are taken when an agent is pushed or
-  blocked, which is where symmetric livelocks arise.
-* ``"rotation"`` (the rule before issue 11): every class uses the rotation rank.
-
-The rotation rank is a deterministic per-agent, per-step rotation of the move order LEFT,
-RIGHT, UP, DOWN: move ``a`` (1..4) gets rank ``(a - 1 - (i + t)) mod 4`` for agent ``i`` at env
-time ``t``; staying gets rank 4. It stands in for pypibt's random shuffle (one fixed order would
-make every agent break ties the same way, which invites symmetric livelocks). Keys are small
-(< 64) and unique per agent, so the search never sorts: each try takes the acceptable candidate
-with the smallest key above the last one tried; the taken key names the action (the rank is
-``a - 1`` in the closer class under ``"path"``, the rotation rank everywhere else).
-
-Commit order. :func:`plan_with_order` also returns the order in which the agents' *final*
-assignments were written during the search (an agent's last write of its planned cell: a
-pushed agent that fails and re-reserves its own cell, and the caller that then takes another
-candidate, count at that last write). It is a permutation of the agents; a successful push puts
-the pusher before the pushed agent, a failed push puts the pushed agent before its caller.
-
-Reservations live on the ``[H*W]`` grid (per cell: the agent on it now and the agent that
-reserved it for the next step, packed in one int32 below 32767 agents). The
-resulting joint action has no vertex conflict (one reservation per cell) and no swap (pypibt's
-edge check), so the env executes it without a single blocked move under both collision rules:
-under ``stay`` all next cells are distinct; under ``pogema_soft`` no two movers share a target
-and a mover's target is never held by a stayer.
+one ``lax.while_loop`` (:func:`_search_loop`). Every choice pypibt leaves to a random number
+generator is fixed deterministically, so that the numpy reference :mod:`experts.reference.pibt`
+reproduces it action for action: the priorities (:func:`priority_order`), the order in which
+an agent tries its candidates (:func:`candidate_keys`) and the commit order
+(:func:`plan_with_order`). The joint action has no vertex conflict (one reservation per cell)
+and no swap (pypibt's edge check), so the env executes it without a blocked move under both
+collision rules.
 """
 
 from __future__ import annotations
@@ -93,11 +37,11 @@ INVALID_KEY = 63
 """Candidate key of a move into an obstacle or off the map (above every valid key, <= 43)."""
 
 TIEBREAKS = ("path", "rotation")
-"""Values of the static ``tiebreak`` argument (see the module docstring); the first is the default."""
+"""Values of the static ``tiebreak`` argument (see :func:`candidate_keys`); the first is the default."""
 
-# Candidate key = class * 5 + rank (rank: the tie-break within the class, see the module doc). Goal classes: 0 closer, 1 stay, 2 farther. Idle:
-# staying is class 0 (key STAY_RANK); a move is class
-# 1 + 4 * (someone's goal) + 2 * (task cell) + (occupied).
+# Candidate key = class * 5 + rank (rank: the tie-break within the class, see candidate_keys).
+# Goal classes: 0 closer, 1 stay, 2 farther. Idle: staying is class 0 (key STAY_RANK); a move is
+# class 1 + 4 * (someone's goal) + 2 * (task cell) + (occupied).
 _CLASS_STRIDE = 5
 
 
@@ -105,9 +49,8 @@ _CLASS_STRIDE = 5
 class PIBTState:
     """Per-episode state of the expert (add a leading axis for a batch).
 
-    ``tiebreak`` is N times the fractional part of each agent's priority: a permutation of
-    ``0..N-1``, fixed for the episode (pypibt keeps the fractional part of a priority when it
-    resets the integer part on arrival). A larger tie-break wins a tie.
+    ``tiebreak`` is N times the fractional part of each agent's priority, fixed for the episode
+    (pypibt keeps it when it resets the integer part on arrival). A larger tie-break wins.
     """
 
     tiebreak: jax.Array  # [N] int32, a permutation of 0..N-1
@@ -131,7 +74,8 @@ def tiebreak_bits(num_agents: int) -> int:
 
 
 def step_cap(num_agents: int) -> int:
-    """Largest ``steps_since_goal`` the packed priority key distinguishes (see module doc)."""
+    """Largest ``steps_since_goal`` the packed priority key distinguishes (:func:`priority_order`):
+    ``2**(29 - ceil(log2 N)) - 1`` (2**20 - 1 for 512 agents, 8191 for 65536)."""
     return 2 ** (29 - tiebreak_bits(num_agents)) - 1
 
 
@@ -142,9 +86,14 @@ def on_goal(params: EnvParams, state: EnvState) -> jax.Array:
 
 
 def priority_order(params: EnvParams, state: EnvState, expert_state: PIBTState) -> jax.Array:
-    """The agents from highest to lowest priority (see the module docstring).
+    """The agents from highest to lowest priority.
 
-    Also usable as the decoding order ``priority`` of the policy (SPEC §5).
+    Ranked lexicographically by working state (DROPPING, every agent in ``mapf``/``lmapf``,
+    before PICKING before IDLE), then ``state.steps_since_goal`` (0 for an agent on its goal,
+    as pypibt resets the priority there), then ``expert_state.tiebreak`` (larger first, like
+    pypibt's fractional initial priority). The three are packed into one int32 key per agent
+    (2 bits phase, the steps, ``ceil(log2 N)`` bits of tie-break) and sorted as one array, so
+    steps are capped at :func:`step_cap`. Also usable as the policy's decoding order (SPEC §5).
 
     Args:
       params: map constants; state: env state of one environment; expert_state: tie-breaks.
@@ -164,14 +113,29 @@ def priority_order(params: EnvParams, state: EnvState, expert_state: PIBTState) 
 
 
 def candidate_keys(params: EnvParams, state: EnvState, tiebreak: str = "path") -> jax.Array:
-    """Every agent's candidate keys, in action order (see the module docstring).
+    """Every agent's candidate keys, in action order.
+
+    PIBT tries an agent's 4 moves and staying in ascending key order ``(class, rank)``:
+
+    * agent with a goal: the class is the move's change of BFS distance to the goal (closer,
+      stay, farther: on the bipartite grid a move changes it by exactly ±1);
+    * IDLE agent (goal -1): staying first; when pushed, its moves are ordered by ``(cell is
+      some agent's current goal, cell is a goal-set cell, cell is occupied now)``: it steps
+      aside rather than onto the pusher's goal, keeps task cells free and prefers empty cells.
+
+    The *rotation rank* of move ``a`` (1..4) for agent ``i`` at env time ``t`` is
+    ``(a - 1 - (i + t)) mod 4``, staying 4: a deterministic stand-in for pypibt's random
+    shuffle (one fixed order would invite symmetric livelocks). ``tiebreak="rotation"`` uses it
+    in every class; ``"path"`` ranks the *closer* moves by action index (``a - 1``), the
+    tie-break of :func:`env.paths.shortest_path_action`, so an unobstructed agent moves as the
+    observation's path channel predicts. Keys are small and unique per agent, so the search
+    never sorts: each try takes the acceptable candidate with the smallest key above the last.
 
     Args:
       params: map constants with ``distances [G, H, W]``; state: env state of one environment.
-      tiebreak: ``"path"`` or ``"rotation"`` (static), the rank within a distance class.
+      tiebreak: ``"path"`` or ``"rotation"`` (static).
     Returns:
-      ``[N, 5]`` int32: entry ``[i, a]`` is the key of action ``a`` for agent ``i`` (PIBT tries
-      an agent's valid candidates in ascending key order; keys are unique per agent), or
+      ``[N, 5]`` int32: ``[i, a]`` the key of action ``a`` for agent ``i``, or
       :data:`INVALID_KEY` for a move into an obstacle or off the map.
     """
     return _candidate_keys(params, state, _occupant(params, state), _check_tiebreak(tiebreak))
@@ -207,8 +171,7 @@ def _occupant(params: EnvParams, state: EnvState) -> jax.Array:
 
 def _candidate_keys(params: EnvParams, state: EnvState, occupant: jax.Array, tiebreak: str) -> jax.Array:
     # Computed candidate-major ([5, N]): with the agent axis minor the elementwise work
-    # vectorises; an [N, 5] layout (minor axis 5) made each elementwise op several times slower
-    # on CPU. Transposed once at the end.
+    # vectorises (an [N, 5] layout, minor axis 5, is much slower on CPU). Transposed at the end.
     if params.distances is None:
         raise ValueError("pibt needs the distance tables: build the Environment with distances=True")
     h, w = params.obstacles.shape
@@ -218,8 +181,7 @@ def _candidate_keys(params: EnvParams, state: EnvState, occupant: jax.Array, tie
     cols = state.positions[None, :, 1] + deltas[:, 1:]
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     flat = jnp.clip(rows, 0, h - 1) * w + jnp.clip(cols, 0, w - 1)  # [5, N]
-    # Flat 1-D gathers (much cheaper on CPU than multi-index gathers into [G, H, W]), and few of
-    # them: one for what is static about a cell, one for what the state says of it.
+    # Few flat 1-D gathers (cheaper on CPU than multi-index ones): static and dynamic cell facts.
     static = jnp.where(params.obstacles, 2, (params.cell_goal >= 0).astype(jnp.int32)).reshape(-1)  # [H*W]
     cell_static = static[flat]
     goal_flat = params.goal_cells[jnp.maximum(state.goals, 0)]
@@ -263,7 +225,7 @@ def plan(params: EnvParams, state: EnvState, expert_state: PIBTState,
       params: the env's :class:`EnvParams` (needs ``distances``).
       state: :class:`EnvState` of one environment (``positions [N, 2]``, ``goals [N]``, ...).
       expert_state: :class:`PIBTState` from :func:`init`.
-      tiebreak: ``"path"`` (default) or ``"rotation"`` (static; see the module docstring).
+      tiebreak: ``"path"`` (default) or ``"rotation"`` (static; see :func:`candidate_keys`).
     Returns:
       ``(actions [N] int32 in the env encoding, expert_state)``; the expert state is returned
       unchanged (the tie-break is fixed for the episode) so callers can thread it uniformly.
@@ -287,7 +249,10 @@ def plan_with_order(params: EnvParams, state: EnvState, expert_state: PIBTState,
     Returns:
       ``(actions [N] int32, commit_order [N] int32, expert_state)``: ``commit_order[k]`` is the
       agent whose final assignment (its last write of its planned cell) was the k-th of the
-      search, a permutation of ``0..N-1`` (see "Commit order" in the module docstring).
+      search, a permutation of ``0..N-1``. A pushed agent that fails and re-reserves its own
+      cell, and the caller that then takes another candidate, count at that last write: a
+      successful push puts the pusher before the pushed agent, a failed push puts the pushed
+      agent before its caller.
     """
     tiebreak = _check_tiebreak(tiebreak)
     inputs, w = _search_inputs(params, state, expert_state, tiebreak)
@@ -299,9 +264,8 @@ def _order_of_stamps(stamp: jax.Array) -> jax.Array:
     """``[N]`` int32 agents by increasing ``stamp [N]`` (unique: one write per search step)."""
     n = stamp.shape[0]
     if n <= _ORDER_PACK_LIMIT:
-        # One int32 per agent, stamp then agent id, sorted as a single array: several times
-        # faster on CPU than an argsort (which sorts value-index pairs). Fits: stamp <= 7N and
-        # N <= 2**14 give stamp << ceil(log2 N) <= 7 * 2**28 < 2**31.
+        # Stamp then agent id in one int32, sorted as one array (cheaper than an argsort).
+        # Fits: stamp <= 7N and N <= 2**14 give stamp << ceil(log2 N) <= 7 * 2**28 < 2**31.
         bits = tiebreak_bits(n)
         return jnp.sort((stamp << bits) | jnp.arange(n, dtype=jnp.int32)) & ((1 << bits) - 1)
     return jnp.argsort(stamp).astype(jnp.int32)
@@ -314,14 +278,13 @@ def _search_inputs(params: EnvParams, state: EnvState, expert_state: PIBTState, 
     occupant = _occupant(params, state)
     keys = _candidate_keys(params, state, occupant, tiebreak)
     order = priority_order(params, state, expert_state)
-    # Materialise the search's inputs (see _search_loop: XLA would otherwise fuse their producers
-    # into the loop body's gathers and recompute them at every step).
+    # Materialised: XLA would otherwise fuse their producers into the loop body's gathers.
     keys, here, occupant, order = jax.lax.optimization_barrier((keys, here, occupant, order))
     return (keys[None], here[None], occupant[None], order[None]), w
 
 
 def _actions_of(last: jax.Array, state: EnvState, tiebreak: str) -> jax.Array:
-    """``[N]`` int32 actions named by the last taken keys ``last [N]`` (see the module doc)."""
+    """``[N]`` int32 actions named by the last taken keys ``last [N]`` (see :func:`candidate_keys`)."""
     # An agent's move is its last taken candidate, unless it ran out of candidates and stays;
     # the key's rank names the action: invert the rotation rank = (a - 1 - offset) mod 4, or,
     # in the closer class under "path", rank = a - 1.
@@ -411,8 +374,8 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         starts planned, its cell reserved (``last`` = the key of that cell, stamp 1), so it is
         never called nor pushed, and the free agents plan around it exactly as PIBT plans around
         an agent assigned earlier. A fixed cell must be one of the agent's valid candidates.
-        An environment whose agents are all fixed does no step. ``None`` (the default) is the
-        unconstrained search, unchanged.
+        An environment whose agents are all fixed does no step. ``None`` (the default): the
+        unconstrained search.
     Returns:
       ``(last [B, N] int32 key of each agent's final candidate, or _FAILED if it stays after
       running out of candidates; stamp [B, N] int32 1 + the search step of each agent's final
@@ -433,24 +396,19 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
     Skipping changes nothing, so all skips up to the next take happen in the same step (all 5
     candidates are checked at once): a step is one take or one failure, or (no call open and
     the next ``_ROOT_WINDOW`` roots all planned) only advances the root. Every agent is called
-    at most once and takes at most 5 candidates, so the loop ends within 6N + ceil(N/4) steps;
-    typically it takes N plus a few percent (one take per call, the pushes included).
+    at most once and takes at most 5 candidates, so the loop ends within 6N + ceil(N/4) steps.
 
     The swap test "j is planned into i's cell" reads the reservation of i's cell: a reservation
     is never left stale (an agent only moves on from a reserved cell after the occupant it
     pushed there failed, and that occupant then re-reserved its own cell), so ``reserved[here_i]
     == j`` exactly when j's next cell is i's cell.
 
-    The commit order: every write of an agent's word (a take or a failure) stores the search
-    step in it (the word's low bits, which also mark the agent planned); its last write is its
-    final assignment, so sorting an environment's stamps gives the order of the final
-    assignments. Stamps are unique within an environment because a step writes for one agent
-    there.
-
-    The B environments share one loop whose state is flat ``[B * X]`` arrays updated by scatters
-    that drop the writes of finished environments. A plain ``jax.vmap`` of a ``while_loop``
-    would instead select between the old and new value of every carried array (the whole
-    ``[B, H*W]`` reservation grid) on every iteration, which is what made batching slow.
+    Every write of an agent's word stores the search step (its stamp, see ``_STAMP_BITS``); a
+    step writes for one agent per environment, so sorting the stamps gives the commit order.
+    The B environments share one loop over flat ``[B * X]`` arrays updated by scatters that
+    drop the writes of finished environments (a ``jax.vmap`` of a ``while_loop`` would select
+    between old and new values of every carried array, the whole ``[B, H*W]`` grid, each
+    iteration).
     """
     b, n, _ = keys.shape
     hw = occupant.shape[1]
@@ -468,9 +426,8 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         grid = occupant + 1  # reserved field (high half) NIL
     else:
         grid = jnp.full_like(occupant, NIL)  # reservations only; occupants stay in `occupant`
-    # Materialise the loop's read-only inputs: without the barrier XLA fuses their producers
-    # (the distance gathers, the priority sort's gathers) into the gathers inside the loop
-    # body and recomputes them at every step.
+    # Materialise the read-only inputs: XLA would fuse their producers into the loop body's
+    # gathers and recompute them at every step.
     rows, order, occupant = jax.lax.optimization_barrier((rows, order, occupant))
     # Out-of-range indices, distinct per environment (scatters promise unique indices): a write
     # there is dropped, which is how an environment with nothing to do this step skips it.
@@ -502,9 +459,8 @@ def _search_loop(keys: jax.Array, here: jax.Array, occupant: jax.Array, order: j
         ahead = root[:, None] + window[None]  # [B, R]
         a = _get(order, agent_base[:, None] + jnp.minimum(ahead, n - 1))  # [B, R]
         unplanned = (ahead < n) & ((_get(word, agent_base[:, None] + a) & _STAMP_MASK) == 0)
-        # Selections are written as masked reductions rather than argmax + take_along_axis:
-        # XLA fuses them into the surrounding loop fusions instead of emitting gathers (on CPU
-        # each extra op in the loop body costs about as much as the work it does).
+        # Masked reductions, not argmax + take_along_axis: XLA fuses them into the loop's
+        # fusions instead of emitting gathers (each extra loop-body op costs on CPU).
         first = jnp.min(jnp.where(unplanned, window[None], _ROOT_WINDOW), axis=1)
         found = first < _ROOT_WINDOW
         a = jnp.sum(jnp.where(window[None] == first[:, None], a, 0), axis=1)

@@ -15,8 +15,8 @@ agent j and j has to get past i (lacam3's ``is_swap_required``: walking the corr
 pair, neither can reach a branch to let the other by) while a branch exists behind i
 (``is_swap_possible``), i tries its candidates in reverse order -- it backs away -- and pulls j
 into its own cell; the pair walks back to the branch, where they pass. The corridor walks and
-the search are :mod:`experts.lacam`'s (:func:`experts.lacam.swap_partners`,
-:func:`experts.lacam.swap_search`), shared with LaCAM's successor generator; this module builds
+the search are :mod:`experts.swap`'s (:func:`experts.swap.swap_partners`,
+:func:`experts.swap.swap_search`), shared with LaCAM's successor generator; this module builds
 their inputs from an env state:
 
 * PIBT's own priority order and candidate keys (:func:`experts.pibt.priority_order`,
@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from env.types import ACTION_DELTAS, EnvParams, EnvState
-from experts import lacam, pibt
+from experts import lacam, pibt, swap
 
 
 def _inputs(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState):
@@ -62,16 +62,16 @@ def _inputs(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState):
     prob = lacam.Problem(dist=dist[None], blocked=params.obstacles.reshape(1, -1), starts=here,
                          goal_ids=goal_ids[None], goals=goals[None], tiebreak=jnp.zeros((1, n), jnp.int32),
                          agent_of_rank=jnp.zeros((1, n), jnp.int32),
-                         neighbours=lacam.free_neighbours(params.obstacles)[None])
+                         neighbours=swap.free_neighbours(params.obstacles)[None])
     return prob, keys, cand[None], here, occupant, order, w
 
 
 def partners(prob, keys, cand, here, occupant) -> tuple[jax.Array, jax.Array]:
-    """lacam3's swap partners (:func:`experts.lacam.swap_partners`, ``([1, N], [1, N])`` int32
+    """lacam3's swap partners (:func:`experts.swap.swap_partners`, ``([1, N], [1, N])`` int32
     agent or NIL), less the pairs heading for the same cell: lacam3 assumes distinct goals, and
     two MAPD agents bound for one pickup or station would pull each other back and forth (the
     tests' warehouse_tiny livelock), while neither needs to get past the other."""
-    ab, c = lacam.swap_partners(prob, here, keys, cand, occupant)
+    ab, c = swap.swap_partners(prob, here, keys, cand, occupant)
     goal = prob.goals[0]
     same = lambda other: (other != pibt.NIL) & (goal[jnp.maximum(other, 0)] == goal[None])
     return jnp.where(same(ab), pibt.NIL, ab), jnp.where(same(c), pibt.NIL, c)
@@ -79,7 +79,7 @@ def partners(prob, keys, cand, here, occupant) -> tuple[jax.Array, jax.Array]:
 
 def _search(prob, keys, cand, here, occupant, order) -> tuple[jax.Array, jax.Array]:
     fixed = jnp.full(here.shape, pibt.NIL, jnp.int32)
-    nxt = lacam.swap_search(keys, cand, here, occupant, order, fixed, partners(prob, keys, cand, here, occupant))
+    nxt = swap.swap_search(keys, cand, here, occupant, order, fixed, partners(prob, keys, cand, here, occupant))
     return nxt[0], lacam.conflict_free(here, nxt, occupant)[0]
 
 

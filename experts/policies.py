@@ -1,10 +1,9 @@
-"""The baselines as policies of the rollout engine (:mod:`env.rollout`): PIBT, PIBT with swap, LaCAM
-and uniform random.
-
-::
+"""The planners as policies of the rollout engine (:mod:`env.rollout`): PIBT, PIBT with swap, LaCAM
+and uniform random. Build them by name with :func:`experts.registry.make_policy`::
 
     from env.rollout import make_evaluation
-    run = make_evaluation(env, PIBTPolicy(env.num_agents))
+    from experts.registry import make_policy
+    run = make_evaluation(env, make_policy("pibt", env))
     metrics, done_step, _ = run(None, env.params, None, jax.random.split(key, 8))
 
 None reads an observation (``observation_fov = None``), so their rollouts never compute one.
@@ -23,15 +22,17 @@ from flax import struct
 from env.types import NUM_ACTIONS, EnvState
 from experts import lacam, pibt, pibt_swap
 
-BASELINES = ("pibt", "random", "lacam", "pibt_swap")
-
-
 @dataclasses.dataclass(frozen=True)
 class PIBTPolicy:
-    """The jittable PIBT expert (:mod:`experts.pibt`); state: its per-episode tie-breaks ``[B, N]``."""
+    """The jittable PIBT expert (:mod:`experts.pibt`); state: its per-episode tie-breaks ``[B, N]``.
+
+    ``commit_order``: also return the order in which PIBT fixed the agents' moves
+    (``extras["commit_order"] [B, N]``, :func:`experts.pibt.plan_with_order`); a SePar policy
+    labelled by this teacher decodes in it without planning again."""
 
     num_agents: int
     observation_fov: Optional[int] = None
+    commit_order: bool = False
 
     def init(self, keys: jax.Array) -> pibt.PIBTState:
         """Tie-breaks of B fresh episodes from ``keys [B]``."""
@@ -39,15 +40,26 @@ class PIBTPolicy:
 
     def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
             params_axis: Optional[int] = None):
-        """One PIBT plan per environment: ``(actions [B, N], state, {})``; no randomness."""
+        """One PIBT plan per environment: ``(actions [B, N], state, extras)``; no randomness."""
+        if self.commit_order:
+            actions, order, state = jax.vmap(pibt.plan_with_order, in_axes=(params_axis, 0, 0))(
+                env_params, env_states, state)
+            return actions, state, {"commit_order": order}
         actions, state = jax.vmap(pibt.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state)
         return actions, state, {}
 
 
 @dataclasses.dataclass(frozen=True)
-class PIBTSwapPolicy(PIBTPolicy):
+class PIBTSwapPolicy:
     """PIBT with lacam3's swap operation (:mod:`experts.pibt_swap`): PIBT's tie-breaks and
     priorities, and agents that pass each other in corridors, so MAPD does not gridlock."""
+
+    num_agents: int
+    observation_fov: Optional[int] = None
+
+    def init(self, keys: jax.Array) -> pibt.PIBTState:
+        """Tie-breaks of B fresh episodes from ``keys [B]`` (PIBT's)."""
+        return jax.vmap(pibt.init, in_axes=(0, None))(keys, self.num_agents)
 
     def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
             params_axis: Optional[int] = None):
@@ -184,18 +196,3 @@ class LaCAMPolicy:
         fallback, _ = jax.vmap(pibt.plan, in_axes=(params_axis, 0, 0))(env_params, env_states, state.expert)
         actions = jnp.where(follow[:, None], planned, fallback)
         return actions, state, {"lacam_status": state.status}
-
-
-def baseline_policy(name: str, num_agents: int, lacam_config: Optional[lacam.LaCAMConfig] = None,
-                    replan_every: int = 0):
-    """``pibt`` (alias ``expert``), ``pibt_swap``, ``random`` or ``lacam`` as a policy object
-    (``lacam_config`` and ``replan_every`` configure :class:`LaCAMPolicy`)."""
-    if name in ("pibt", "expert"):
-        return PIBTPolicy(num_agents)
-    if name == "pibt_swap":
-        return PIBTSwapPolicy(num_agents)
-    if name == "random":
-        return RandomPolicy(num_agents)
-    if name == "lacam":
-        return LaCAMPolicy(num_agents, lacam_config or lacam.LaCAMConfig(), replan_every)
-    raise ValueError(f"unknown baseline policy {name!r} (one of {', '.join(BASELINES)})")

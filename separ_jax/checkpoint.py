@@ -44,6 +44,7 @@ def atomic_write_bytes(path: str, data: bytes) -> None:
 
 
 def atomic_write_text(path: str, text: str) -> None:
+    """Writes ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_write_bytes`)."""
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
@@ -64,7 +65,7 @@ def save(path: str, tree, meta: dict) -> None:
 
 def read_meta(path: str) -> dict:
     """The metadata of a checkpoint file: a dict (validates the format; what the dict must hold
-    is the reader's to check, e.g. :func:`separ_jax.driver.load_policy`)."""
+    is the reader's to check, e.g. :func:`separ_jax.policy_io.load_policy`)."""
     return _read(path)[0]
 
 
@@ -100,8 +101,31 @@ def load(path: str, template) -> tuple[Any, dict]:
     named = _leaves_with_paths(template)
     if len(leaves) != len(named):
         raise InputError(f"{path}: checkpoint has {len(leaves)} arrays, this model/config expects {len(named)} (another model shape?)")
+    return _restore(path, leaves, template, range(len(named))), meta
+
+
+def load_ends(path: str, head, tail=None) -> tuple[Any, Any, dict]:
+    """Restores only the first leaves of a checkpoint into ``head``'s structure and its last
+    leaves into ``tail``'s (``None``: none), e.g. the parameters (a training state's first
+    field) and the value moments (its last) without a template of the whole state.
+
+    Returns ``(head tree, tail tree, meta)``; InputError as :func:`load`.
+    """
+    meta, leaves = _read(path)
+    n_head, n_tail = len(jax.tree.leaves(head)), len(jax.tree.leaves(tail))
+    if len(leaves) < n_head + n_tail:
+        raise InputError(f"{path}: checkpoint has {len(leaves)} arrays, this model/config expects at least "
+                         f"{n_head + n_tail} (another model shape?)")
+    first = _restore(path, leaves, head, range(n_head))
+    last = _restore(path, leaves, tail, range(len(leaves) - n_tail, len(leaves))) if tail is not None else None
+    return first, last, meta
+
+
+def _restore(path: str, leaves: dict, template, indices) -> Any:
+    """``template``'s structure filled with the stored arrays at ``indices`` (shape-checked)."""
+    named = _leaves_with_paths(template)
     restored = []
-    for i, (name, want) in enumerate(named):
+    for i, (name, want) in zip(indices, named):
         got = leaves.get(str(i))
         if not hasattr(got, "shape") or not hasattr(got, "dtype"):
             raise InputError(f"{path}: not a separ-jax checkpoint, or the file is corrupt (array {i} is missing)")
@@ -114,5 +138,4 @@ def load(path: str, template) -> tuple[Any, dict]:
                 f"{path}: {name} is {got.dtype}{list(got.shape)} in the checkpoint, {dtype}{list(shape)} here (another model shape or config?)"
             )
         restored.append(got)
-    treedef = jax.tree_util.tree_structure(template)
-    return jax.tree_util.tree_unflatten(treedef, restored), meta
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), restored)

@@ -20,6 +20,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``separ`` parser with one subcommand per module of :data:`separ_jax.commands.COMMANDS`."""
     parser = _Parser(prog="separ", description="SePar (Sequence Pathfinder) in pure JAX.")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:
@@ -28,6 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Runs ``separ`` on ``argv`` (default ``sys.argv[1:]``; no command = ``train``).
+
+    Returns the exit status: 0, 2 for bad input (one ``separ: error:`` line), 130 on Ctrl-C.
+    """
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -33,6 +33,7 @@ from typing import Any
 from env import mazegen
 from env.errors import InputError
 from env.types import COLLISION_RULES, GOAL_REWARDS, REWARD_MODES, TASKS, EnvConfig
+from experts import registry
 from separ_jax.model.config import DECODINGS, OBSERVATIONS
 from separ_jax.model.config import PRESETS as MODEL_PRESETS
 
@@ -97,7 +98,7 @@ class ModelSettings:
         (benchmarks/RESULTS.md "Speed and memory, part 4"). A run written before this key
         existed resumes with today's default: its actions do not depend on it.
       observation: the planes the network reads (:attr:`separ_jax.model.config.ModelConfig.observation`):
-        ``full`` (SPEC §3.6's 13) or ``follower`` (obstacles, other agents, the own shortest
+        ``full`` (SPEC §3.6's NUM_CHANNELS planes, env.observation) or ``follower`` (obstacles, other agents, the own shortest
         path: the SePar-Follower ablation; preset ``follower`` trains it by RL alone).
     """
 
@@ -165,13 +166,10 @@ class LossSettings:
       advantage: ``per_agent`` (SPEC §6: agent i's ratio weighted by the GAE of its own reward
         under ``env.reward_mode`` with its own value, normalised over the batch) or ``joint``
         (the mean over agents of those advantages, every agent weighted by the team's).
-      expert: the BC teacher: ``pibt`` (one-step PIBT), ``pibt_swap`` (one-step PIBT with
-        lacam3's swap operation, :mod:`experts.pibt_swap`: agents pass each other in corridors
-        and at dead ends, where plain PIBT gridlocks in MAPD) or ``lacam`` (``env.task`` mapf/lmapf
-        only): the label of a state is the first move of a LaCAM plan from its configuration
-        to the current goals, replanned when the configuration leaves the plan or a goal
-        changes, PIBT where no plan was found (:class:`separ_jax.train.LaCAMLabelled`). The
-        decoding order ``commit`` stays PIBT's.
+      expert: the BC teacher, any planner of :mod:`experts.registry` that can label states for
+        ``env.task`` (:func:`experts.registry.teacher_names`: ``pibt``, ``pibt_swap``, ``lacam``
+        for mapf/lmapf; its labelling budgets are the registry's), labelling every visited
+        state (:class:`separ_jax.policy.Labelled`). The decoding order ``commit`` stays PIBT's.
     """
 
     rl_weight: float = 1.0
@@ -226,7 +224,7 @@ class TrainConfig:
 ORDERS = ("index", "random", "priority", "commit")
 BC_SOURCES = ("visited", "expert", "both")
 ADVANTAGES = ("per_agent", "joint")
-EXPERTS = ("pibt", "lacam", "pibt_swap")
+EXPERTS = registry.NameView(teacher=True)  # the BC teachers of experts.registry, read at each use
 
 # Choice-valued keys. The env's lists are env/types.py's (EnvConfig also checks them itself);
 # the model presets are the model's own.
@@ -361,9 +359,10 @@ def _validate(config: TrainConfig) -> None:
         raise InputError(f"config: num_envs ({config.num_envs}) must be divisible by ppo.minibatches ({config.ppo.minibatches})")
     if config.loss.rl_weight == 0 and config.loss.bc_weight == 0 and config.loss.bc_weight_final == 0:
         raise InputError("config: loss.rl_weight and loss.bc_weight are both 0: nothing to learn")
-    if config.loss.expert == "lacam" and config.env.task not in ("mapf", "lmapf"):
-        raise InputError(f"config: loss.expert = lacam needs env.task mapf or lmapf (LaCAM plans every agent to "
-                         f"its goal), got {config.env.task!r}")
+    try:
+        registry.check_teacher(config.loss.expert, config.env.task)
+    except InputError as e:
+        raise InputError(f"config: loss.expert = {config.loss.expert}: {e}") from None
     if config.env.map.startswith(mazegen.PREFIX):  # a generated map or stream: its grammar, no I/O
         try:
             mazegen.parse_spec(config.env.map)

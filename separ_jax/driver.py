@@ -58,7 +58,7 @@ import numpy as np
 
 from env import mazegen
 from env.errors import InputError
-from separ_jax import checkpoint, multihost
+from separ_jax import checkpoint, multihost, policy_io
 from separ_jax.config import TrainConfig, flatten, from_dict, to_toml
 from separ_jax.progress import MetricsWriter, Progress, read_metrics
 
@@ -174,18 +174,6 @@ def inspect_run_dir(out_dir: str) -> RunDir:
     return RunDir(out_dir, "foreign", has_ckpt)
 
 
-def _checkpoint_config(meta: dict, path: str) -> TrainConfig:
-    """The training config recorded in a checkpoint's metadata (InputError if it has none)."""
-    raw = meta.get("config")
-    if not isinstance(raw, dict):
-        what = "has no config" if raw is None else f"has a config that is not an object ({type(raw).__name__})"
-        raise InputError(f"{path}: the checkpoint's metadata {what}: not a separ-jax training checkpoint")
-    try:
-        return from_dict(raw)
-    except InputError as e:
-        raise InputError(f"{path}: {e}") from None
-
-
 def _checkpoint_iteration(meta: dict, path: str) -> int:
     it = meta.get("iteration")
     if not isinstance(it, int) or isinstance(it, bool) or it < 0:
@@ -231,7 +219,7 @@ def plan_run(config: TrainConfig, out_dir: str, resume: bool = False, force: boo
         return RunPlan(run_dir, True, False, 0)  # killed before its first checkpoint: start clean
     ckpt_path = os.path.join(out_dir, checkpoint.FILENAME)
     meta = checkpoint.read_meta(ckpt_path)
-    ckpt_config = _checkpoint_config(meta, ckpt_path)
+    ckpt_config = policy_io.config_of(meta, ckpt_path)
     done = _checkpoint_iteration(meta, ckpt_path)
     if not _same_run(ckpt_config, config):
         raise InputError(f"{ckpt_path}: was written by a different config (compare {os.path.join(out_dir, CONFIG_FILE)})")
@@ -310,7 +298,7 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
 
     def start():  # on process 0: shapes checked before anything is written
         if resume and plan.run_dir.has_checkpoint:
-            return checkpoint.load(ckpt_path, runner)[0], plan.done
+            return _load_runner(ckpt_path, runner), plan.done
         if config.init_from:  # a fresh start from a trained network (a curriculum stage)
             return _init_from(config, runner), plan.done
         return runner, plan.done
@@ -374,72 +362,33 @@ def run_training(config: TrainConfig, out_dir: str, resume: bool = False, log=pr
     return RunResult(out_dir=out_dir, iterations=done, seconds=time.perf_counter() - t_start, last_metrics=last, runner=runner)
 
 
-# A policy file's metadata ``kind``: the network alone (see :func:`save_policy`), not a run's state.
-POLICY_KIND = "separ-jax-policy-v1"
 # The config fields that make two networks interchangeable (init_from checks them).
 _MODEL_KEYS_PREFIX = "model."
 
 
-def _policy_tree(runner):
-    """What a policy file holds: the parameters and the value normaliser's moments."""
-    return {"params": runner.params, "value_stats": runner.value_stats}
+def _load_runner(path: str, runner):
+    """The training state in checkpoint ``path``, shaped like ``runner``.
 
-
-def _policy_file(spec: str) -> str:
-    """The file behind a policy spec: a run directory's checkpoint, ``pretrained:NAME``'s policy
-    file, or ``spec`` itself (a checkpoint or policy file)."""
-    from separ_jax.pretrained import registry as pretrained
-
-    if pretrained.is_pretrained(spec):
-        return pretrained.path(spec)
-    return os.path.join(spec, checkpoint.FILENAME) if os.path.isdir(spec) else spec
-
-
-def _read_policy(path: str):
-    """``(config, tree, meta)`` of a checkpoint file, run directory, policy file or
-    ``pretrained:NAME``: ``tree`` = ``{"params", "value_stats"}``, shape-checked against the
-    recorded config's model."""
-    from separ_jax.train import Trainer
-
-    ckpt = _policy_file(path)
-    meta = checkpoint.read_meta(ckpt)
-    config = dataclasses.replace(_checkpoint_config(meta, ckpt), devices=1)
-    trainer = Trainer(config)
-    template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))  # shapes only: nothing is computed
-    if meta.get("kind") == POLICY_KIND:
-        tree, meta = checkpoint.load(ckpt, _policy_tree(template))
-    else:
-        runner, meta = checkpoint.load(ckpt, template)
-        tree = _policy_tree(runner)
-    return config, tree, meta
-
-
-def load_policy(path: str):
-    """``(config, params)`` of a trained policy, shape-checked.
-
-    ``path`` is a run directory, a training checkpoint, a policy file (:func:`save_policy`) or
-    ``pretrained:NAME`` (a policy shipped in the package, :mod:`separ_jax.pretrained`).
-    A missing or corrupt file, an unknown pretrained name, metadata without a ``config``
-    object, a config that does not validate, or arrays of another shape are one-line
-    InputErrors naming the file.
-
-    The config comes back with ``devices = 1``: a policy trained data-parallel is evaluated on
-    one device, also on a machine with fewer devices than it was trained on.
+    A checkpoint whose rollout streams hold the SePar policy's state alone (written when the
+    PIBT-family teachers lived inside the policy: its tie-breaks were the labels' tie-breaks)
+    loads too: the teacher's state is those same tie-breaks, so the run continues exactly.
     """
-    config, tree, _ = _read_policy(path)
-    return config, tree["params"]
+    from separ_jax.policy import LabelledState
 
-
-def save_policy(path: str, source: str, extra_meta: dict | None = None) -> dict:
-    """Writes the policy of ``source`` (a run directory or checkpoint) to ``path`` atomically:
-    the network's parameters and value moments only, with the training config and iteration
-    (and ``extra_meta``) in its metadata. The file loads wherever a checkpoint does
-    (:func:`load_policy`, ``separ eval --checkpoint``, ``init_from``). Returns the metadata."""
-    config, tree, meta = _read_policy(source)
-    out = {"kind": POLICY_KIND, "config": flatten(config), "iteration": meta.get("iteration", 0)}
-    out.update(extra_meta or {})
-    checkpoint.save(path, tree, out)
-    return out
+    try:
+        return checkpoint.load(path, runner)[0]
+    except InputError as error:
+        streams = (runner.policy.policy, runner.expert.policy)
+        if not all(isinstance(s, LabelledState) and isinstance(s.teacher, type(s.inner.expert)) for s in streams):
+            raise
+        inner_only = lambda r: r.replace(policy=r.policy.replace(policy=r.policy.policy.inner),
+                                         expert=r.expert.replace(policy=r.expert.policy.inner))
+        try:
+            old = checkpoint.load(path, inner_only(runner))[0]
+        except InputError:
+            raise error from None
+        labelled = lambda stream: stream.replace(policy=LabelledState(inner=stream.policy, teacher=stream.policy.expert))
+        return old.replace(policy=labelled(old.policy), expert=labelled(old.expert))
 
 
 def _check_init_from(config: TrainConfig) -> None:
@@ -451,8 +400,8 @@ def _check_init_from(config: TrainConfig) -> None:
     if not config.init_from:
         return
     try:
-        ckpt = _policy_file(config.init_from)
-        source = _checkpoint_config(checkpoint.read_meta(ckpt), ckpt)
+        ckpt = policy_io.policy_file(config.init_from)
+        source = policy_io.config_of(checkpoint.read_meta(ckpt), ckpt)
     except InputError as e:
         raise InputError(f"init_from: {e}") from None
     mine, theirs = flatten(config), flatten(source)
@@ -468,6 +417,6 @@ def _init_from(config: TrainConfig, runner):
     """``runner`` with the network (parameters, value moments) of ``config.init_from``
     (checked by :func:`_check_init_from`; a fresh optimiser, environments and key)."""
     _check_init_from(config)
-    _, tree, _ = _read_policy(config.init_from)
+    _, tree, _ = policy_io.read_policy(config.init_from)
     params = jax.tree.map(lambda x: np.asarray(x), tree["params"])
     return runner.replace(params=params, value_stats=tree["value_stats"])

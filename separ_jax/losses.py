@@ -1,19 +1,14 @@
 """Pure training losses: GAE, the PPO clipped surrogate, the value loss, the entropy bonus and the
 behaviour-cloning cross-entropy (SPEC §6).
 
-Every function here is a pure function of arrays (no config, no model, no RNG), so the trainer can
-call it inside its jitted iteration and the tests can pin it with known answers.
+Every function is a pure function of arrays (no config, no model, no RNG), called inside the
+trainer's jitted iteration. ``tests/test_losses.py`` pins their float32 operations and their
+order bit for bit. Two things keep results reproducible to the last bit:
 
-Bit-exactness. These functions were cut out of ``Trainer._advantages`` / ``Trainer._loss`` and
-perform the *same float32 operations in the same order* (``tests/test_losses.py`` compares them
-bit for bit, and their jaxprs, with verbatim copies of the old code). Two things keep it so:
-
-* ``gamma``, ``lam``, ``clip`` and ``huber_delta`` are meant to be **Python floats** (config
-  values), as before: products such as ``gamma * lam`` and ``1.0 - clip`` are then folded in
-  float64 by Python and rounded once to float32. Passing jax arrays instead still works, but
-  those sub-expressions would be computed in float32 and may differ in the last bit.
-* Keep the shapes the old code used (e.g. ``[T, B, N]``, not a flattened ``[T*B, N]``) when the
-  numbers must match an older run: a reduction over a differently shaped array may sum in a
+* pass ``gamma``, ``lam``, ``clip`` and ``huber_delta`` as **Python floats** (config values):
+  products such as ``gamma * lam`` and ``1.0 - clip`` are then folded in float64 by Python and
+  rounded once to float32 (jax arrays work, but those products are then float32);
+* keep the ``[T, B, N]`` shapes: a reduction over a differently shaped array may sum in a
   different order.
 
 Shape letters: ``T`` rollout steps, ``B`` environments, ``N`` agents, ``A`` actions.
@@ -27,9 +22,7 @@ import optax
 from flax import struct
 from jax import lax
 
-# Added to the standard deviation when normalising advantages, so a batch of equal advantages
-# (std 0) gives zeros instead of NaN.
-NORM_EPS = 1e-8
+NORM_EPS = 1e-8  # added to the std in normalize: equal advantages give zeros, not NaN
 
 
 # --------------------------------------------------------------------------------------- GAE
@@ -63,7 +56,7 @@ def gae(rewards: jax.Array, values: jax.Array, last_values: jax.Array, terminate
 
     def back(acc, xs):
         delta, cont = xs
-        # Written as before: ``gamma * lam`` is one Python-float product (see module doc).
+        # ``gamma * lam`` is one Python-float product (see the module docstring).
         acc = delta + gamma * lam * cont * acc
         return acc, acc
 
@@ -73,11 +66,8 @@ def gae(rewards: jax.Array, values: jax.Array, last_values: jax.Array, terminate
 
 
 def normalize(x: jax.Array) -> jax.Array:
-    """``(x - mean(x)) / (std(x) + 1e-8)`` over all elements of ``x`` (any shape, same shape out).
-
-    Advantage normalisation over the whole batch: makes the surrogate's scale independent of the
-    reward scale. ``std`` is the population std (``ddof=0``).
-    """
+    """``(x - mean(x)) / (std(x) + 1e-8)`` over all elements of ``x`` (any shape, same shape
+    out; population std). Makes the surrogate's scale independent of the reward scale."""
     return (x - x.mean()) / (x.std() + NORM_EPS)
 
 
@@ -92,11 +82,8 @@ def joint_advantage(advantages: jax.Array) -> jax.Array:
 
 def per_agent_advantage(advantages: jax.Array) -> jax.Array:
     """Per-agent advantages ``[T, B, N]`` (SPEC §6, MAT's reference trainer): agent i's own GAE,
-    :func:`normalize`-d over the whole ``[T, B, N]`` batch. Dimensionless.
-
-    Unlike :func:`joint_advantage` each agent's ratio is weighted by its own advantage, so the
-    reward modes (``individual``, ``partial``, ``global``) are different credit assignments.
-    """
+    :func:`normalize`-d over the whole batch. Dimensionless. Each agent's ratio is weighted by
+    its own advantage, so the reward modes are different credit assignments."""
     return normalize(advantages)
 
 
@@ -111,10 +98,10 @@ blow the normalised targets up."""
 
 @struct.dataclass
 class ValueStats:
-    """Running moments of the value targets (debiased exponential moving averages, as MAPPO's
-    ``ValueNorm``). All ``[]`` float32; the zero state means mean 0, std 1."""
+    """Running moments of the value targets (debiased EMAs, as MAPPO's ``ValueNorm``). All
+    ``[]`` float32; the zero state means mean 0, std 1."""
 
-    mean: jax.Array  # EMA of the returns (biased towards 0; see ``debias``)
+    mean: jax.Array  # EMA of the returns (biased towards 0)
     mean_sq: jax.Array  # EMA of the squared returns
     debias: jax.Array  # 1 - beta^updates: divides the EMAs into unbiased estimates
 
@@ -194,9 +181,8 @@ def value_loss(values: jax.Array, returns: jax.Array, huber_delta: float) -> jax
 
 
 def entropy_bonus(entropy: jax.Array) -> jax.Array:
-    """Mean policy entropy (nats), a float32 scalar; the trainer *subtracts*
-    ``entropy_coef * entropy_bonus(...)`` from the loss. ``entropy``: ``[...]`` per-agent
-    entropies of the current policy."""
+    """Mean of the per-agent entropies ``entropy [...]`` (nats), a float32 scalar; the trainer
+    *subtracts* ``entropy_coef * entropy_bonus(...)`` from the loss."""
     return jnp.mean(entropy)
 
 
@@ -205,8 +191,7 @@ def label_log_probs(logits: jax.Array, labels: jax.Array) -> jax.Array:
     """``log_softmax(logits)[label]``: ``logits [..., A]`` float32, ``labels [...]`` int in
     ``0..A-1`` -> ``[...]`` float32 log-probabilities (nats).
 
-    The same operations as the teacher-forced decoder's ``log_probs`` (log_softmax over the last
-    axis, then a gather), so applied to its ``logits`` it gives the same bits on real agents.
+    The teacher-forced decoder's own operations, so on its ``logits`` it gives the same bits.
     """
     logp_all = jax.nn.log_softmax(logits, axis=-1)
     return jnp.take_along_axis(logp_all, labels[..., None].astype(jnp.int32), axis=-1)[..., 0]
@@ -216,14 +201,11 @@ def bc_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array | None = None)
     """Behaviour-cloning cross-entropy ``-log pi(a* | ô, a*_<k)``, a float32 scalar (nats).
 
     Args:
-      logits: ``[..., A]`` float32 teacher-forced decoder logits (``DecodeOutput.logits`` /
-        ``EvalOutput.logits``: computed with the expert actions as the decoder's inputs, in the
-        rollout's decoding order).
+      logits: ``[..., A]`` float32 teacher-forced decoder logits (``EvalOutput.logits``, with
+        the expert actions as the decoder's inputs, in the rollout's decoding order).
       labels: ``[...]`` int expert actions a*, the same ones fed to the decoder.
-      mask: ``[...]`` bool or None. None: mean over all positions (what the trainer does; with
-        no padding this equals ``-mean(DecodeOutput.log_probs)`` bit for bit). Given: mean over
-        the True positions only (padded agents, whose logits are 0, are left out, not counted as
-        zeros); 0 when no position is True.
+      mask: ``[...]`` bool or None: the mean runs over the True positions only (0 when none);
+        None: over all positions.
     """
     return negative_log_likelihood(label_log_probs(logits, labels), mask)
 
@@ -231,10 +213,8 @@ def bc_loss(logits: jax.Array, labels: jax.Array, mask: jax.Array | None = None)
 def negative_log_likelihood(log_probs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     """``-mean(log_probs)`` (over the True positions of ``mask``; 0 when none), a float32 scalar.
 
-    :func:`bc_loss` from the expert actions' log-probabilities when the decoder already
-    returns them (``EvalOutput.log_probs`` of the teacher-forced pass on the labels): the
-    trainer takes this path, which keeps XLA from fusing a second log-softmax differently
-    inside the whole training program (the value is the same up to the last float bit).
+    :func:`bc_loss` from the labels' log-probs (``EvalOutput.log_probs`` of the teacher-forced
+    pass on the labels): the trainer's path, so XLA does not fuse a second log-softmax.
     """
     if mask is None:
         return -jnp.mean(log_probs)

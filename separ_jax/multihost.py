@@ -1,39 +1,18 @@
 """Multi-host data-parallel training (SPEC §7): one process per host, one program over all hosts.
 
 ``separ train --coordinator HOST:PORT --num-processes P --process-id I`` starts process ``I`` of
-``P`` (one per host; process 0 also runs the coordination service at ``HOST:PORT``). Each
-process calls :func:`initialize` before anything touches a device; ``jax.devices()`` then lists
-every process's devices, and the data-parallel mesh of :mod:`separ_jax.parallel` spans them all:
-every process runs the same jitted chunk on its own devices (its slice of the environment
-batch), and XLA's collectives (gloo between CPU processes) join them. Nothing else changes in
-the training program, so the result equals the one-process run up to the order of
-floating-point reductions.
+``P`` (process 0 also serves the coordination service at ``HOST:PORT``). Each process calls
+:func:`initialize` before anything touches a device; ``jax.devices()`` then lists every
+process's devices, the mesh of :mod:`separ_jax.parallel` spans them all, and XLA's collectives
+(gloo between CPU processes) join them. The result equals the one-process run up to the order
+of floating-point reductions (``tests/test_multihost.py``).
 
-The run directory belongs to process 0 alone, which may be the only one that can see it (hosts
-need not share a file system):
-
-* :func:`is_writer`: process 0 (and the only process of a one-host run) plans the run, reads
-  the checkpoint on resume and writes the marker, config, metrics, checkpoints and evaluation;
-  the other processes write nothing;
-* :func:`on_writer` runs a step (a check, a read) on process 0 only and makes its failure
-  everyone's: a refusal there stops every process (process 0 with its own message, the others
-  with a line pointing to it) instead of leaving them waiting in a collective;
-  :func:`everywhere` does the same for a step every process runs (a config file, a map);
-* :func:`share` / :func:`share_json` hand process 0's arrays / JSON values to every process
-  (the starting state, so all processes start from process 0's checkpoint on resume, and from
-  identical state on a fresh run);
-* :func:`place` lays host data that every process holds in full onto the global mesh, each
-  process filling its own devices' shards (``jax.make_array_from_callback``; ``jax.device_put``
-  of process-local arrays would check every leaf across processes first);
-* :func:`to_host` copies a globally laid-out tree to every process's host memory, gathering
-  the environment-sharded leaves across processes (a collective: every process calls it, at the
-  same point, e.g. at each checkpoint); process 0 then saves the copy.
-
-On one process (no :func:`initialize`) every function here is a plain call or the identity, so
-the single-host path is unchanged. Tested by ``tests/test_multihost.py``: two processes on one
-machine (one CPU device each, gloo) train the ``smoke`` preset through ``separ train`` (a fresh
-run, then a resume) and end with the parameters of one process on 2 forced CPU devices (``1e-4``
-relative asserted, as in ``tests/test_parallel.py``; equal in fact) and the same integer state.
+The run directory belongs to process 0 alone (hosts need not share a file system):
+:func:`is_writer` plans, reads and writes the run; :func:`on_writer` / :func:`everywhere` run
+a step on process 0 / on every process and make a failure stop every process;
+:func:`share` / :func:`share_json` hand process 0's values to all; :func:`place` and
+:func:`to_host` move state between host memory and the global mesh. On one process every
+function here is a plain call or the identity.
 """
 
 from __future__ import annotations
@@ -99,7 +78,11 @@ def active() -> bool:
 
 
 def is_writer() -> bool:
-    """Whether this process owns the run directory: process 0 (always true on one process)."""
+    """Whether this process owns the run directory: process 0 (always true on one process).
+
+    Process 0 plans the run, reads the checkpoint on resume and writes the marker, config,
+    metrics, checkpoints and evaluation; the other processes write nothing.
+    """
     return jax.process_index() == 0
 
 
@@ -187,7 +170,9 @@ def share_json(value):
 
 def place(tree, shardings):
     """``tree`` (host data each process holds in full and alike) laid out with ``shardings`` (a
-    matching pytree of global shardings): every process fills only its own devices' shards."""
+    matching pytree of global shardings): every process fills only its own devices' shards
+    (``jax.make_array_from_callback``; ``jax.device_put`` of process-local arrays would check
+    every leaf across processes first)."""
     def put(x, sharding):
         host = np.asarray(x)
         return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])

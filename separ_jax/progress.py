@@ -38,6 +38,7 @@ class Progress:
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
 
     def update(self, done: int, extra: str = "") -> None:
+        """Draws the line for ``done`` of ``total`` units (rate and ETA since construction)."""
         elapsed = time.perf_counter() - self.t0
         rate = (done - self.start_done) / elapsed if elapsed > 0 else 0.0
         eta = (self.total - done) / rate if rate > 0 else float("inf")
@@ -65,6 +66,8 @@ class MetricsWriter:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
 
     def truncate_after(self, iteration: int) -> None:
+        """Keeps the leading rows with ``iteration <= iteration`` (stops at a torn or foreign
+        line), rewriting the file atomically."""
         if not os.path.exists(self.path):
             return
         kept = []
@@ -82,6 +85,7 @@ class MetricsWriter:
         atomic_write_text(self.path, "".join(kept))
 
     def write(self, rows: list[dict]) -> None:
+        """Appends ``rows`` as JSON lines (sorted keys), flushed and fsynced."""
         with open(self.path, "a", encoding="utf-8") as f:
             for row in rows:
                 f.write(json.dumps(row, sort_keys=True) + "\n")

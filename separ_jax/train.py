@@ -1,47 +1,25 @@
-"""Training: rollout + GAE + PPO + behaviour cloning as one pure, jittable iteration (SPEC §6).
+"""Training: rollout + GAE + PPO + behaviour cloning as one pure, jittable iteration (SPEC §6)::
 
-``make_train(config)`` returns ``train(key) -> (runner, metrics)`` which runs all
-``config.iterations`` inside one ``lax.scan`` (PureJaxRL's shape). The CLI uses the same pieces
-through :class:`Trainer`: ``init(key)`` and a jitted ``run_chunk(runner, length)`` that scans
-``length`` iterations between host returns (logging, checkpoints, progress).
+    train = make_train(config)                       # all iterations in one lax.scan
+    runner, metrics = jax.jit(train)(jax.random.PRNGKey(0))
+    trainer = Trainer(config)                        # the same pieces for the driver:
+    runner, metrics = trainer.run_chunk(trainer.init(key), length=10)
 
-The trainer is construction code plus calls: rollouts are :func:`env.rollout.make_rollout` with
-:class:`separ_jax.policy.SeparPolicy`, the losses are :mod:`separ_jax.losses`, the network is
-reached only through :class:`separ_jax.model.api.SeparModel`. One iteration:
+One iteration (:meth:`Trainer.iteration`): a rollout of T steps over B environments with
+auto-reset (:func:`env.rollout.make_rollout`), the behaviour policy sampling and the teacher
+``loss.expert`` labelling every visited state (:class:`separ_jax.policy.Labelled`), optionally a
+second stream driven by the teacher (``loss.bc_source`` ``expert``/``both``); GAE per agent
+(:meth:`Trainer.advantages`); ``ppo.epochs`` x ``ppo.minibatches`` updates of the clipped
+surrogate, value and entropy terms plus ``bc_weight(it)`` times the teacher's cross-entropy
+(:mod:`separ_jax.losses`), each minibatch whole trajectories replayed from the LSTM carry at the
+rollout's start. A non-finite loss or parameter skips the update and raises a sticky
+``nonfinite`` flag. The map constants and observation tables are arguments of the compiled
+chunk, not constants baked into it.
 
-  1. rollout of T steps over B environments with auto-reset: the behaviour policy samples
-     (cached autoregressive decoding in the configured order) and PIBT labels every visited
-     state (DAgger-style); truncated episodes are bootstrapped with the value of the true
-     final state. Optionally (``loss.bc_source`` ``expert``/``both``) a second stream driven by
-     the expert, for BC on expert-visited states.
-  2. GAE per agent from agent i's reward (under ``env.reward_mode``) and its own value V_i
-     (:meth:`Trainer.advantages`). ``loss.advantage = per_agent`` (SPEC §6) weights agent i's
-     ratio by its own advantage, normalised over ``[T, B, N]``; ``joint`` by the mean over
-     agents (= GAE of the mean reward with the mean value, by linearity), normalised over
-     ``[T, B]``. With ``ppo.value_norm`` the value head predicts standardised returns (running
-     moments in the state, :class:`separ_jax.losses.ValueStats`).
-  3. ``ppo.epochs`` x ``ppo.minibatches`` (over environments; each minibatch keeps whole
-     trajectories so the LSTM replays from the carry stored at the rollout's start). Per-agent
-     ratios are taken in the rollout's own decoding order (stored with the transition). Loss:
-     ``rl_weight * (clipped surrogate + value_coef * Huber(value - return) - entropy_coef *
-     entropy) + bc_weight(it) * BC`` with BC the cross-entropy of the expert's action under
-     teacher forcing in the same order.
-  4. A non-finite loss or parameter skips the update and raises a sticky ``nonfinite`` flag;
-     the driver stops and keeps the last good checkpoint.
-
-The map constants and observation tables are arguments of the compiled chunk, not constants
-baked into it.
-
-**Streams of generated maps.** With ``env.map = "generated:FAMILY"`` (no seed; :mod:`env.mazegen`)
-every chunk trains on a fresh generated map: the chunk that starts at iteration ``i`` of a run
-seeded ``s`` plays ``generated:FAMILY:stream_seed(s, i)`` laid out by :func:`env.mazegen.stream_map`
-(padded to one shape, start and goal sets of one size, corridor tables padded to one count), so
-the chunk compiles once for all maps. The chunk begins by resetting both rollout streams onto
-its map (:meth:`Trainer.switch_map`: agents of the previous map would stand on its cells). The
-maps follow from the run's seed and the chunk's first iteration alone, so a resumed run meets
-the maps of the uninterrupted one. Why a map per chunk and not per environment: one map per
-compiled call keeps every program of the trainer as it is (the decoder's geometry and the
-losses read one ``[H, W]`` map); the environments of a chunk share it.
+With ``env.map = "generated:FAMILY"`` (:mod:`env.mazegen`) each chunk trains on its own
+generated map, the map of the run's seed and the chunk's first iteration, laid out to one shape
+so the chunk compiles once; the chunk first restarts both streams on it
+(:meth:`Trainer.switch_map`). One map per compiled call keeps every program's ``[H, W]`` map.
 """
 
 from __future__ import annotations
@@ -60,28 +38,27 @@ from env.environment import Environment
 from env.map_specs import load_map
 from env.observation import make_observation_tables, observe_batch
 from env.rollout import RolloutState, StepRecord, make_rollout, reset_streams
-from experts import lacam
-from experts.policies import LaCAMPlanState, LaCAMPolicy
+from experts.registry import make_teacher
 from separ_jax import losses, parallel
 from separ_jax.config import TrainConfig
 from separ_jax.model.api import SeparModel
 from separ_jax.model.geometry import Geometry
-from separ_jax.policy import SeparPolicy
+from separ_jax.policy import Labelled, SeparPolicy
 
 
 @struct.dataclass
 class RunnerState:
     """Everything training carries from one iteration to the next (checkpointed whole)."""
 
-    params: Any
+    params: Any  # first: policy files read a checkpoint's parameters as its first arrays
     opt_state: Any
-    policy: RolloutState  # the policy-driven rollout stream ([B] envs + SeparState)
-    expert: RolloutState  # the expert-driven stream (used when loss.bc_source is expert/both)
+    policy: RolloutState  # the policy-driven rollout stream ([B] envs + LabelledState)
+    expert: RolloutState  # the teacher-driven stream (used when loss.bc_source is expert/both)
     key: jax.Array  # uint32[2] raw PRNG key (serialisable)
     iteration: jax.Array  # [] int32 iterations done
     nonfinite: jax.Array  # [] bool sticky: a non-finite loss or parameter was met
-    # Running moments of the value targets (ppo.value_norm), else None: a checkpoint written
-    # without them (before the key existed, or with it off) has the same arrays as before.
+    # Running moments of the value targets (ppo.value_norm), else None (no arrays); last, where
+    # policy files read them.
     value_stats: Any = None
 
 
@@ -89,7 +66,7 @@ class RunnerState:
 class Transition:
     """One rollout step for B envs (stacked to ``[T, B, ...]`` by the scan)."""
 
-    obs: jax.Array  # [B, N, 13, m, m]
+    obs: jax.Array  # [B, N, NUM_CHANNELS, m, m] (env.observation.NUM_CHANNELS)
     positions: jax.Array  # [B, N, 2] int32 the agents' cells (the decoder's geometry)
     reset: jax.Array  # [B, N] bool, this observation starts an episode
     order: jax.Array  # [B, N] int32 decoding order used (position -> agent)
@@ -131,67 +108,6 @@ def transition_of(step: StepRecord) -> Transition:
         final_values=final_values, expert_actions=x["expert_actions"], reached=step.info.reached_goal,
         delivered=step.info.delivered, blocked=step.info.blocked,
     )
-
-
-LACAM_LABEL_ITERATIONS = 512
-"""``loss.expert = lacam``: the node and iteration budget of each labelling search."""
-LACAM_LABEL_REPLAN_EVERY = 16
-"""``loss.expert = lacam``: steps after which a failed (or old) labelling search is repeated."""
-
-
-@struct.dataclass
-class LaCAMLabelledState:
-    """:class:`separ_jax.policy.SeparState`'s fields (``[B]`` leading axis) plus the labeller's plans."""
-
-    expert: Any  # pibt.PIBTState [B, N] tie-breaks of the episode
-    carry: Any  # LSTMCarry [B, N, L]
-    reset: jax.Array  # [B, N] bool: the next observation starts an episode
-    lacam: LaCAMPlanState  # [B] the LaCAM labeller's current plans
-
-
-@dataclasses.dataclass(frozen=True)
-class LaCAMLabelled:
-    """A :class:`SeparPolicy` whose BC labels (``extras["expert_actions"] [B, N]``) come from LaCAM
-    (``loss.expert = lacam``), and in ``expert`` mode its actions too.
-
-    The labeller is :class:`experts.policies.LaCAMPolicy` with ``replan_off_plan``: the label of
-    a state is the first move of a LaCAM plan (``LACAM_LABEL_ITERATIONS`` iterations, no
-    horizon) from the state's configuration to its current goals, planned again whenever the
-    visited configuration is not the plan's or a goal changed, PIBT where the search found no
-    plan (then searched again after ``LACAM_LABEL_REPLAN_EVERY`` steps). Everything else
-    (decoding order, log-probs, values, the LSTM carry) is the inner policy's.
-    """
-
-    inner: SeparPolicy
-    labeller: LaCAMPolicy
-
-    @property
-    def observation_fov(self) -> Optional[int]:
-        return self.inner.observation_fov
-
-    @staticmethod
-    def for_env(inner: SeparPolicy, max_steps: int) -> "LaCAMLabelled":
-        config = lacam.LaCAMConfig(max_nodes=LACAM_LABEL_ITERATIONS, max_iterations=LACAM_LABEL_ITERATIONS,
-                                   max_length=max_steps)
-        return LaCAMLabelled(inner, LaCAMPolicy(inner.num_agents, config, replan_every=LACAM_LABEL_REPLAN_EVERY,
-                                                replan_off_plan=True))
-
-    def init(self, keys: jax.Array) -> LaCAMLabelledState:
-        s = self.inner.init(keys)
-        return LaCAMLabelledState(expert=s.expert, carry=s.carry, reset=s.reset, lacam=self.labeller.init(keys))
-
-    def act(self, params, env_params, env_states, obs, state: LaCAMLabelledState, keys: jax.Array,
-            params_axis: Optional[int] = None):
-        """``(actions [B, N], state, extras)`` as :meth:`SeparPolicy.act`, with LaCAM's labels."""
-        actions, inner, extras = self.inner.act(params, env_params, env_states, obs, state, keys, params_axis)
-        labels, plans, _ = self.labeller.act(None, env_params, env_states, None, state.lacam, keys, params_axis)
-        if self.inner.mode == "expert":
-            actions = labels
-        new = LaCAMLabelledState(expert=inner.expert, carry=inner.carry, reset=inner.reset, lacam=plans)
-        return actions, new, {**extras, "expert_actions": labels}
-
-    def bootstrap_values(self, params, obs: jax.Array, state) -> jax.Array:
-        return self.inner.bootstrap_values(params, obs, state)
 
 
 def bc_weight_at(config: TrainConfig, iteration: jax.Array) -> jax.Array:
@@ -237,14 +153,12 @@ class Trainer:
         self.tables = self._tables(self.env)
         self.model = SeparModel(config.model.model_config(config.env.fov))
         n, fov = config.env.num_agents, config.env.fov
-        labeller = "pibt_swap" if config.loss.expert == "pibt_swap" else "pibt"
-        self.behaviour = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="sample", labels=True,
-                                     expert=labeller)
-        self.expert_driven = SeparPolicy(self.model, n, fov, order=config.loss.order, mode="expert", labels=True,
-                                         expert=labeller)
-        if config.loss.expert == "lacam":  # BC labels (and the expert stream's moves) from LaCAM
-            self.behaviour = LaCAMLabelled.for_env(self.behaviour, config.env.max_steps)
-            self.expert_driven = LaCAMLabelled.for_env(self.expert_driven, config.env.max_steps)
+        # Both streams are labelled by the teacher loss.expert (experts.registry); the expert
+        # stream executes its labels.
+        self.behaviour = Labelled(SeparPolicy(self.model, n, fov, order=config.loss.order, mode="sample"),
+                                  make_teacher(config.loss.expert, self.env))
+        self.expert_driven = Labelled(SeparPolicy(self.model, n, fov, order=config.loss.order, mode="expert"),
+                                      make_teacher(config.loss.expert, self.env))
         self.rollout = make_rollout(self.env, self.behaviour, config.rollout_steps, auto_reset=True,
                                     emit=transition_of, bootstrap=True)
         self.expert_rollout = make_rollout(self.env, self.expert_driven, config.rollout_steps, auto_reset=True,
@@ -391,12 +305,12 @@ class Trainer:
         key, k_roll, k_eroll, k_upd = jax.random.split(runner.key, 4)
         policy, traj = self.rollout(runner.params, env_params, tables, runner.policy, k_roll)
         obs = observe_batch(env_params, policy.env, tables, cfg.env.fov)
-        last = self.model.encode(runner.params, obs, policy.policy.carry, policy.policy.reset).values
+        last = self.model.encode(runner.params, obs, policy.policy.inner.carry, policy.policy.inner.reset).values
         expert_stream, expert_traj, expert_carry0 = runner.expert, None, None
         if cfg.loss.bc_source in ("expert", "both"):
-            expert_carry0 = runner.expert.policy.carry
+            expert_carry0 = runner.expert.policy.inner.carry
             expert_stream, expert_traj = self.expert_rollout(runner.params, env_params, tables, runner.expert, k_eroll)
-        return Collected(policy=policy, traj=traj, carry0=runner.policy.policy.carry, last_values=last,
+        return Collected(policy=policy, traj=traj, carry0=runner.policy.policy.inner.carry, last_values=last,
                          expert=expert_stream, expert_traj=expert_traj, expert_carry0=expert_carry0,
                          key=key, update_key=k_upd)
 

@@ -74,7 +74,7 @@ def test_expert_mapf_text_reports_success_soc_makespan(capsys, tmp_path):
         (["--checkpoint", "nowhere", "--map", "warehouse_tiny", "--agents", "4", "--steps", str(10**8)], "--steps"),
         (["--policy", "greedy", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "--policy"),
         (["--agents", "4", "--steps", "8"], "--map"),
-        (["--policy", "lacam", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "--task mapf or lmapf"),
+        (["--policy", "lacam", "--map", "warehouse_tiny", "--agents", "4", "--steps", "8"], "planner lacam does not support task mapd (it supports: mapf, lmapf)"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(capsys, argv, needle):

@@ -278,22 +278,23 @@ def test_commit_order_policy_decodes_in_pibts_commit_order_and_labels_with_its_p
     from env.observation import make_observation_tables, observe_batch
     from env.types import EnvConfig
     from experts import pibt
-    from separ_jax.policy import SeparPolicy, decoding_order
+    from experts.registry import make_teacher
+    from separ_jax.policy import Labelled, SeparPolicy, decoding_order
 
     env = Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=8, max_steps=16))
     tables = make_observation_tables(env)
     model = SeparModel(make_config("tiny", fov=FOV, bind=True, shield=True))
-    policy = SeparPolicy(model, 8, FOV, order="commit", mode="expert", labels=True)
+    policy = Labelled(SeparPolicy(model, 8, FOV, order="commit", mode="expert"), make_teacher("pibt", env))
     keys = jax.random.split(jax.random.PRNGKey(5), 3)
     states = jax.vmap(env.reset)(keys)
     pstate = policy.init(keys)
     params = model.init(jax.random.PRNGKey(0))
     obs = observe_batch(env.params, states, tables, FOV)
     actions, _, extras = jax.jit(policy.act)(params, env.params, states, obs, pstate, jax.random.split(keys[0], 2))
-    labels, commit, _ = jax.vmap(pibt.plan_with_order, in_axes=(None, 0, 0))(env.params, states, pstate.expert)
+    labels, commit, _ = jax.vmap(pibt.plan_with_order, in_axes=(None, 0, 0))(env.params, states, pstate.inner.expert)
     np.testing.assert_array_equal(np.asarray(extras["order"]), np.asarray(commit))
     np.testing.assert_array_equal(np.asarray(extras["expert_actions"]), np.asarray(labels))
     np.testing.assert_array_equal(np.asarray(actions), np.asarray(labels))
     assert all(sorted(row) == list(range(8)) for row in np.asarray(commit))
     with pytest.raises(ValueError, match="commit_order"):
-        decoding_order("commit", keys[0], env.params, states, pstate.expert)
+        decoding_order("commit", keys[0], env.params, states, pstate.inner.expert)

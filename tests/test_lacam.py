@@ -28,12 +28,13 @@ from hypothesis import strategies as st
 
 from env.environment import Environment, Instance
 from env.maps import make_map, parse_pogema_string
+from env.padding import pad_map
 from env.rollout import make_rollout, reset_episodes
 from env.types import EnvConfig
 from experts import lacam, pibt
-from experts.batching import pad_map, stack_params
+from experts.batching import stack_params
 from experts.policies import LaCAMPolicy
-from lacam_reference import SOLVED, ReferenceLaCAM, check_plan
+from experts.reference.lacam import SOLVED, ReferenceLaCAM, check_plan
 
 # One-cell corridors, dead ends and a loop: PIBT alone livelocks here.
 from test_pibt import CORRIDORS  # noqa: E402  (the same map as the PIBT tests)
@@ -456,7 +457,7 @@ def test_lacam_expert_needs_a_task_with_goals():
 
     assert resolve_config("smoke", None, ["env.task=mapf", "loss.expert=lacam"]).loss.expert == "lacam"
     assert resolve_config("smoke", None, ["env.task=mapf"]).loss.expert == "pibt"
-    with pytest.raises(InputError, match="loss.expert = lacam needs env.task mapf or lmapf .*, got 'mapd'"):
+    with pytest.raises(InputError, match=r"loss.expert = lacam: planner lacam does not support task mapd \(it supports: mapf, lmapf\)"):
         resolve_config("smoke", None, ["env.task=mapd", "loss.expert=lacam"])
     with pytest.raises(InputError, match="loss.expert must be one of pibt, lacam"):
         resolve_config("smoke", None, ["loss.expert=cbs"])
@@ -468,18 +469,20 @@ def test_lacam_labels_are_lacam_policys_actions_on_the_visited_states():
     LaCAMPolicy (replanning off the plan) replayed on the same visited states; the first one is
     the first move of a fresh LaCAM plan, and the sampling policy leaves the plans (replans)."""
     from separ_jax.config import resolve_config
-    from separ_jax.train import LaCAMLabelled, Trainer
+    from separ_jax.policy import Labelled
+    from separ_jax.train import Trainer
 
     trainer = Trainer(resolve_config("smoke", None, ["env.task=mapf", "loss.expert=lacam"]))
-    assert isinstance(trainer.behaviour, LaCAMLabelled) and isinstance(trainer.expert_driven, LaCAMLabelled)
+    assert isinstance(trainer.behaviour, Labelled) and isinstance(trainer.behaviour.teacher, LaCAMPolicy)
+    assert isinstance(trainer.expert_driven.teacher, LaCAMPolicy)
     runner = trainer.init(jax.random.PRNGKey(0))
     env, steps, n = trainer.env, trainer.config.rollout_steps, trainer.config.env.num_agents
     rollout = make_rollout(env, trainer.behaviour, steps, emit=lambda s: (s.state, s.extras["expert_actions"]))
     _, (states, labels) = jax.jit(rollout)(runner.params, env.params, trainer.tables, runner.policy, jax.random.key(1))
-    config = trainer.behaviour.labeller.config
-    labeller = LaCAMPolicy(n, config, replan_every=trainer.behaviour.labeller.replan_every, replan_off_plan=True)
+    config = trainer.behaviour.teacher.config
+    labeller = LaCAMPolicy(n, config, replan_every=trainer.behaviour.teacher.replan_every, replan_off_plan=True)
     act = jax.jit(lambda s, plans: labeller.act(None, env.params, s, None, plans, None)[:2])
-    plans = runner.policy.policy.lacam
+    plans = runner.policy.policy.teacher
     for t in range(steps):
         state = jax.tree.map(lambda x: x[t], states)
         expected, plans = act(state, plans)

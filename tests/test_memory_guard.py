@@ -15,8 +15,9 @@ from env.environment import (DEFAULT_MEMORY_BUDGET, MEMORY_BUDGET_VAR, Environme
 from env.errors import InputError
 from env.map_specs import load_map
 from env.maps import GridMap, from_array, parse_pogema_string
+from env.rollout import make_evaluation
 from env.types import EnvConfig
-from experts.rollout import baseline_rollout
+from experts.registry import make_policy
 
 from cli_helpers import assert_one_line_error, assert_one_line_input_error, run_cli
 
@@ -228,6 +229,7 @@ def test_den520d_builds_with_max_goal_cells(shared_maps):
     seconds = time.perf_counter() - t0
     assert env.params.distances.shape == (512, 257, 256)
     assert seconds < 20.0, seconds  # about 2 s on one core
-    out = baseline_rollout(env, 16)(env.params, jax.random.split(jax.random.key(0), 1))
-    assert int(out.final.time[0]) == 16
-    assert int(np.asarray(out.final.collisions).sum()) == 0  # PIBT's joint moves are conflict-free
+    metrics, _, _ = make_evaluation(env, make_policy("pibt", env), 16)(None, env.params, None,
+                                                                     jax.random.split(jax.random.key(0), 1))
+    assert int(metrics["steps"][0]) == 16
+    assert int(np.asarray(metrics["collisions"]).sum()) == 0  # PIBT's joint moves are conflict-free

@@ -1,4 +1,4 @@
-"""The 13-channel observation (SPEC §3.6): known answers per channel on hand-built maps, a
+"""The observation of NUM_CHANNELS planes (SPEC §3.6): known answers per channel on hand-built maps, a
 per-agent numpy reference of the documented rules on random states, and jit/vmap behaviour."""
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def plane(rows):
 
 # ---------------------------------------------------------------------------- numpy reference
 def reference(env, state, fov):
-    """Per-agent loops over the documented rules (module docstring of env.observation)."""
+    """Per-agent loops over the documented rules (docstring of env.observation.observe)."""
     m, half = fov, fov // 2
     obst = np.asarray(env.params.obstacles)
     h, w = obst.shape

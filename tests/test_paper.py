@@ -23,12 +23,8 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO
-
-if str(REPO) not in sys.path:  # benchmarks/ is not an installed package: import it from the checkout
-    sys.path.insert(0, str(REPO))
-
-from benchmarks.paper import cli, common, ood, plotting, pogema, runtime, throughput  # noqa: E402
+from benchmarks import learning, pogema_suite
+from benchmarks.paper import cli, common, ood, plotting, pogema, runtime, throughput
 
 TINY = dict(maps=["warehouse_tiny"], agents=[4], steps=8, episodes=2, seed=0)
 
@@ -48,10 +44,10 @@ def fresh_policy():
 
 @pytest.fixture(scope="module")
 def policy_file(tmp_path_factory, fresh_policy):
-    """That network written as a policy file (what ``separ_jax.driver.save_policy`` writes)."""
+    """That network written as a policy file (what ``separ_jax.policy_io.save_policy`` writes)."""
     from separ_jax import checkpoint, losses
     from separ_jax.config import flatten
-    from separ_jax.driver import POLICY_KIND
+    from separ_jax.policy_io import POLICY_KIND
 
     config = fresh_policy.config
     path = tmp_path_factory.mktemp("policy") / "policy.msgpack"
@@ -172,12 +168,11 @@ def test_runtime_rows_and_fitted_exponent(fresh_policy):
 # ----------------------------------------------------------------------------- pogema
 @pytest.mark.slow  # compiles rollouts of its own: kept out of the default suite's time budget
 def test_pogema_pibt_is_the_suites(shared_maps):
-    suite = common.bench("pogema_suite")
     bset = pogema.SETS["mazes-one-shot"]
     instances = bset.instances(2)
     root = shared_maps / "mazes"
     ours = pogema.evaluate_batch(pogema.load_batch(root, bset, 4, instances), None)
-    theirs = suite.run_setting("mapf", 4, [m for m, _ in instances], root)
+    theirs = pogema_suite.run_setting("mapf", 4, [m for m, _ in instances], root)
     for key in ("success", "isr", "soc", "soc_success", "makespan_success", "collisions", "maps", "steps"):
         assert ours[key] == theirs[key], key
 
@@ -284,7 +279,6 @@ def test_without_matplotlib_json_and_markdown_are_still_written(tmp_path, monkey
 
 def test_learning_curve_plot_uses_matplotlib(tmp_path):
     pytest.importorskip("matplotlib")
-    learning = common.bench("learning")
     curve = [{"train_seconds": t, "fraction_of_expert": f} for t, f in ((0, 0.0), (30, 0.5), (60, 0.9))]
     inst = {"map": "warehouse_small", "num_agents": 8, "episodes": 4, "max_steps": 128}
     path = tmp_path / "curve.png"

@@ -117,10 +117,10 @@ def test_device_count_errors_are_one_line_and_write_nothing(tmp_path):
 
 
 def test_a_two_device_policy_evaluates_on_one_device(two_device_run):
-    from separ_jax.driver import load_policy
-    from separ_jax.evaluate import compare_with_expert
+    from separ_jax.policy_io import load_policy
+    from separ_jax.evaluate import Instances, compare_with_expert
 
     config, params = load_policy(os.path.join(two_device_run["tmp"], "two"))
     assert config.devices == 1 and config.num_envs == 4
-    report = compare_with_expert(config, params, steps=8, episodes=2)
+    report = compare_with_expert(config, params, Instances(steps=8, episodes=2))
     assert report["expert"]["collisions"] == 0 and 0 <= report["greedy"]["throughput"]

@@ -23,15 +23,16 @@ from env.analysis import largest_component_mask
 from env.environment import Environment, Instance
 from env.map_specs import load_map
 from env.maps import load_movingai_map, load_pogema_map, make_map, parse_pogema_string
+from env.padding import pad_map
 from env.paths import shortest_path_action
-from env.rollout import make_rollout, reset_episodes
+from env.rollout import make_evaluation, make_rollout, reset_episodes
 from env.types import DOWN, DROPPING, IDLE, LEFT, NOOP, PICKING, RIGHT, UP, EnvConfig, EnvParams
 from env.warehouse import PRESETS
 from experts import pibt
-from experts.batching import pad_map, stack_params
+from experts.batching import stack_params
 from experts.policies import PIBTPolicy
-from experts.rollout import baseline_rollout
-from pibt_reference import ReferencePIBT, next_positions, plan_reference, plan_with_order_reference
+from experts.reference.pibt import ReferencePIBT, next_positions, plan_reference, plan_with_order_reference
+from experts.registry import make_policy
 
 ROOM = """
 .......
@@ -247,13 +248,17 @@ def _random_instance(grid_map, rng, n: int, goals_per_agent: int, name: str) -> 
 
 
 def _assert_expert_rollouts_conflict_free(envs, steps: int):
+    """The expert on every env (one batched evaluation): ``(metrics [B], final phases [B, N])``."""
     params = stack_params([e.params for e in envs])
     keys = jax.random.split(jax.random.key(0), len(envs))
-    out = jax.device_get(baseline_rollout(envs[0], steps, params_batched=True)(params, keys))
+    emit = lambda s: {"blocked": jnp.sum(s.info.blocked, axis=-1), "phases": s.next_state.phases}
+    run = make_evaluation(envs[0], make_policy("pibt", envs[0]), steps, params_axis=0, emit=emit)
+    metrics, _, trace = jax.device_get(run(None, params, None, keys))
+    blocked = trace["blocked"].sum(axis=0)
     for k, env in enumerate(envs):
-        assert out.blocked[k] == 0, f"{env.grid_map.name}: {out.blocked[k]} blocked moves"
-        assert out.final.collisions[k].sum() == 0
-    return out
+        assert blocked[k] == 0, f"{env.grid_map.name}: {blocked[k]} blocked moves"
+        assert metrics["collisions"][k] == 0
+    return metrics, trace["phases"][-1]
 
 
 def test_mapd_expert_has_no_collisions_on_every_warehouse_preset(rule="stay"):
@@ -273,9 +278,9 @@ def test_mapd_expert_has_no_collisions_on_every_warehouse_preset(rule="stay"):
         small = make_map(m.obstacles, pickups=pickups, dropoffs=dropoffs, name=m.name)
         inst = _random_instance(small, rng, n, 1, m.name)
         envs.append(Environment(pad_map(small, h, w), cfg, instance=Instance(starts=inst.starts, goals=[], name=m.name)))
-    out = _assert_expert_rollouts_conflict_free(envs, steps)
-    assert (out.final.goals_reached.sum(axis=1) > 0).all()  # every map makes progress
-    assert (out.final.phases == IDLE).any()  # idle agents did occur
+    metrics, phases = _assert_expert_rollouts_conflict_free(envs, steps)
+    assert (metrics["goals_reached"] > 0).all()  # every map makes progress
+    assert (phases == IDLE).any()  # idle agents did occur
 
 
 @pytest.mark.parametrize("rule", ["stay", "pogema_soft"])
@@ -292,8 +297,8 @@ def test_lmapf_expert_has_no_collisions_on_shared_pogema_and_movingai_maps(share
     h, w = max(m.height for m in maps), max(m.width for m in maps)
     cfg = EnvConfig(num_agents=n, max_steps=steps, task="lmapf", collision=rule)
     envs = [Environment(pad_map(m, h, w), cfg, instance=inst) for m, inst in zip(maps, instances)]
-    out = _assert_expert_rollouts_conflict_free(envs, steps)
-    assert (out.final.goals_reached.sum(axis=1) > 0).all()
+    metrics, _ = _assert_expert_rollouts_conflict_free(envs, steps)
+    assert (metrics["goals_reached"] > 0).all()
 
 
 # ---------------------------------------------------------------------- documented behaviour

@@ -1,5 +1,5 @@
 """PIBT with swap (experts/pibt_swap.py): pinned to the recursive numpy reference of lacam3's
-``funcPIBT`` (tests/lacam_reference.py, with this module's two rules: idle agents, partners bound
+``funcPIBT`` (experts/reference/lacam.py, with this module's two rules: idle agents, partners bound
 for the same cell) on random MAPD and lifelong states, conflict-free, the plain PIBT's plan where
 nothing needs a swap, and the corridor where plain PIBT waits forever.
 """
@@ -20,10 +20,11 @@ from env.map_specs import load_map
 from env.maps import make_map
 from env.rollout import make_evaluation
 from env.types import EnvConfig
-from experts import lacam, pibt, pibt_swap
+from experts import pibt, pibt_swap, swap
 from experts.batching import stack_params
-from experts.policies import PIBTPolicy, PIBTSwapPolicy, baseline_policy
-from lacam_reference import _SwapPIBT
+from experts.policies import PIBTPolicy, PIBTSwapPolicy
+from experts.registry import make_policy, make_teacher
+from experts.reference.lacam import _SwapPIBT
 from test_pibt import _hypothesis_envs, assert_conflict_free, planner_params, random_state
 
 
@@ -48,7 +49,7 @@ def _batched():
         _, ok = pibt_swap.next_cells(params, state, expert)
         actions, _ = pibt_swap.plan(params, state, expert)
         plain, _ = pibt.plan(params, state, expert)
-        partners = lacam.swap_partners(*_partner_inputs(params, state, expert))
+        partners = swap.swap_partners(*_partner_inputs(params, state, expert))
         return actions, ok, plain, jnp.any(jnp.stack(partners) != pibt.NIL)
 
     return jax.jit(jax.vmap(both))
@@ -123,9 +124,9 @@ def test_mapd_on_warehouse_small_does_not_gridlock_where_plain_pibt_does():
     assert float(swap["throughput"][0]) > 3 * float(plain["throughput"][0])
 
 
-def test_baseline_name_and_distance_tables_required():
-    assert isinstance(baseline_policy("pibt_swap", 3), PIBTSwapPolicy)
+def test_registry_name_and_distance_tables_required():
     env = Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=2, task="mapd"))
+    assert isinstance(make_policy("pibt_swap", env), PIBTSwapPolicy)
     state = env.reset(jax.random.key(0))
     with pytest.raises(ValueError, match="distance tables"):
         pibt_swap.plan(env.params.replace(distances=None), state, pibt.init(jax.random.key(0), 2))
@@ -137,16 +138,14 @@ def test_separ_driven_by_its_pibt_swap_labels_replays_pibt_swaps_episode():
     from env.observation import make_observation_tables
     from separ_jax.model.api import SeparModel
     from separ_jax.model.config import make_config
-    from separ_jax.policy import SeparPolicy
+    from separ_jax.policy import Labelled, SeparPolicy
 
     env = Environment(load_map("warehouse_tiny"), EnvConfig(num_agents=6, max_steps=24))
     model = SeparModel(make_config("tiny", fov=5))
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     emit = lambda s: s.state.positions
     ref_metrics, _, ref_positions = make_evaluation(env, PIBTSwapPolicy(6), emit=emit)(None, env.params, None, keys)
-    driven = SeparPolicy(model, 6, 5, mode="expert", labels=True, expert="pibt_swap")
+    driven = Labelled(SeparPolicy(model, 6, 5, mode="expert"), make_teacher("pibt_swap", env))
     params = model.init(jax.random.PRNGKey(0), 6)
     metrics, _, positions = make_evaluation(env, driven, emit=emit)(params, env.params, make_observation_tables(env), keys)
     np.testing.assert_array_equal(ref_positions, positions)
-    with pytest.raises(ValueError, match="expert"):
-        SeparPolicy(model, 6, 5, labels=True, expert="lacam")

@@ -21,7 +21,8 @@ from env.errors import InputError
 from separ_jax import checkpoint, pretrained
 from separ_jax.cli import main
 from separ_jax.config import resolve_config
-from separ_jax.driver import _init_from, load_policy, run_training, save_policy
+from separ_jax.driver import _init_from, run_training
+from separ_jax.policy_io import load_policy, save_policy
 
 from cli_helpers import assert_one_line_error
 
@@ -113,13 +114,13 @@ def test_shipped_policy_loads_and_matches_its_card(name):
 def test_shipped_policy_card_and_first_result(name):
     """Each shipped policy loads by name and reproduces its card's first (small) result."""
     from env.map_specs import load_map
-    from separ_jax.evaluate import compare_with_expert
+    from separ_jax.evaluate import Instances, compare_with_expert
 
     card, config, params = _card_and_policy(name)
     small = card["results"][0]
-    report = compare_with_expert(config, params, grid_map=load_map(small["map"]), agents=small["agents"],
-                                 steps=small["steps"], episodes=small["episodes"], seed=small["seed"],
-                                 task=small["task"], sampled=False)
+    instances = Instances(grid_map=load_map(small["map"]), agents=small["agents"], steps=small["steps"],
+                          episodes=small["episodes"], seed=small["seed"], task=small["task"])
+    report = compare_with_expert(config, params, instances, sampled=False)
     # Same keys, same program: PIBT's numbers are exact; the policy's are float-rounding
     # sensitive across machines (a greedy argmax can flip), hence the tolerance.
     assert report["expert"]["throughput"] == pytest.approx(small["expert_throughput"], rel=1e-6)

@@ -14,10 +14,10 @@ from env.observation import make_observation_tables
 from env.rollout import make_evaluation, make_rollout, reset_episodes, reset_streams
 from env.types import EnvConfig
 from experts.policies import PIBTPolicy, RandomPolicy
-from experts.rollout import baseline_rollout
 from separ_jax.model.api import SeparModel
 from separ_jax.model.config import make_config
-from separ_jax.policy import SeparPolicy
+from experts.registry import make_teacher
+from separ_jax.policy import Labelled, SeparPolicy
 
 N = 4
 
@@ -57,7 +57,7 @@ def test_expert_driven_separ_replays_the_pibt_episode_exactly(env, model):
     tables = make_observation_tables(env)
     emit = lambda s: s.state.positions
     pibt_metrics, _, pibt_positions = make_evaluation(env, PIBTPolicy(N), emit=emit)(None, env.params, None, keys)
-    driven = SeparPolicy(model, N, 5, mode="expert", labels=True)
+    driven = Labelled(SeparPolicy(model, N, 5, mode="expert"), make_teacher("pibt", env))
     separ_metrics, _, separ_positions = make_evaluation(env, driven, emit=emit)(params, env.params, tables, keys)
     np.testing.assert_array_equal(pibt_positions, separ_positions)
     assert trees_equal(pibt_metrics, separ_metrics)
@@ -79,7 +79,7 @@ def test_auto_reset_starts_fresh_instances_and_keeps_the_true_final_state(env):
 
 def test_truncation_values_only_on_truncating_steps(env, model):
     short = Environment(env.grid_map, EnvConfig(num_agents=N, max_steps=3))
-    policy = SeparPolicy(model, N, 5, labels=True)
+    policy = Labelled(SeparPolicy(model, N, 5), make_teacher("pibt", short))
     params = model.init(jax.random.PRNGKey(0), N)
     tables = make_observation_tables(short)
     start = reset_streams(short, policy, jax.random.PRNGKey(1), 2, short.params)
@@ -95,13 +95,17 @@ def test_truncation_values_only_on_truncating_steps(env, model):
 
 def test_batched_maps_equal_one_map_at_a_time():
     from experts.batching import stack_params
+    from experts.registry import make_policy
 
     maps = [load_map("warehouse_tiny")] * 2
     envs = [Environment(m, EnvConfig(num_agents=N, max_steps=16, task="lmapf")) for m in maps]
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
-    batched = baseline_rollout(envs[0], 16, params_batched=True)(stack_params([e.params for e in envs]), keys)
-    single = baseline_rollout(envs[0], 16)(envs[0].params, keys)
-    assert trees_equal(batched.final, single.final)
+    policy = make_policy("pibt", envs[0])
+    emit = lambda s: s.next_state
+    batched = make_evaluation(envs[0], policy, 16, params_axis=0, emit=emit)(
+        None, stack_params([e.params for e in envs]), None, keys)
+    single = make_evaluation(envs[0], policy, 16, emit=emit)(None, envs[0].params, None, keys)
+    assert trees_equal(batched, single)  # metrics, done steps and every step's state
 
 
 class TracedPIBT(PIBTPolicy):

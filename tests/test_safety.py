@@ -20,7 +20,8 @@ import pytest
 from env.errors import InputError
 from separ_jax import checkpoint, driver
 from separ_jax.config import resolve_config, to_toml
-from separ_jax.driver import MARKER, load_policy, run_training
+from separ_jax.driver import MARKER, run_training
+from separ_jax.policy_io import load_policy
 from separ_jax.progress import read_metrics
 from cli_helpers import assert_one_line_error, run_cli
 

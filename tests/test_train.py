@@ -13,7 +13,8 @@ from env.errors import InputError
 from separ_jax import checkpoint
 from separ_jax.cli import main
 from separ_jax.config import resolve_config
-from separ_jax.driver import NonFiniteLoss, load_policy, run_training
+from separ_jax.driver import NonFiniteLoss, run_training
+from separ_jax.policy_io import load_policy
 from separ_jax.progress import read_metrics
 from separ_jax.train import Trainer
 
@@ -65,6 +66,23 @@ def test_resume_is_equivalent_to_an_uninterrupted_run(tmp_path, trainer):
     assert params_equal(straight.runner.params, resumed.runner.params)
     strip = lambda rows: [{k: v for k, v in r.items() if k != "agent_steps_per_s"} for r in rows]
     assert strip(read_metrics(str(tmp_path / "straight" / "metrics.jsonl"))) == strip(read_metrics(str(tmp_path / "split" / "metrics.jsonl")))
+
+
+def test_resume_of_a_checkpoint_whose_streams_hold_the_policy_state_alone(tmp_path, trainer):
+    # The layout of checkpoints written when PIBT's labels came from inside the SePar policy:
+    # each rollout stream's policy state is the SeparState alone (no teacher state beside it).
+    from separ_jax import checkpoint
+
+    straight = train(smoke(), tmp_path / "straight", trainer)
+    train(smoke(), tmp_path / "old", trainer, stop_after=2)
+    path = str(tmp_path / "old" / checkpoint.FILENAME)
+    meta = checkpoint.read_meta(path)
+    runner, _ = checkpoint.load(path, jax.eval_shape(trainer.init, jax.random.PRNGKey(0)))
+    inner_only = runner.replace(policy=runner.policy.replace(policy=runner.policy.policy.inner),
+                                expert=runner.expert.replace(policy=runner.expert.policy.inner))
+    checkpoint.save(path, inner_only, meta)
+    resumed = train(smoke(), tmp_path / "old", trainer, resume=True)
+    assert resumed.iterations == 4 and params_equal(straight.runner.params, resumed.runner.params)
 
 
 def test_ppo_ratio_is_one_on_the_first_minibatch(tmp_path, trainer):
@@ -156,11 +174,11 @@ def test_cli_refuses_to_overwrite_a_run_and_resume_needs_one(capsys, tmp_path):
 
 
 def test_policy_and_expert_are_evaluated_on_the_same_instances(tmp_path, trainer):
-    from separ_jax.evaluate import compare_with_expert
+    from separ_jax.evaluate import Instances, compare_with_expert
 
     train(smoke(), tmp_path / "e", trainer, stop_after=1)
     config, params = load_policy(str(tmp_path / "e"))
-    report = compare_with_expert(config, params, steps=12, episodes=2, seed=3)
+    report = compare_with_expert(config, params, Instances(steps=12, episodes=2, seed=3))
     assert set(report) >= {"greedy", "sampled", "expert", "fraction_of_expert", "instances"}
     for policy in ("greedy", "sampled", "expert"):
         assert {"throughput", "deliveries_per_step", "collisions", "blocked_per_agent_step",
@@ -220,7 +238,7 @@ def test_training_flops_agree_with_xla_cost_analysis(monkeypatch):
     runner = trainer.init(jax.random.PRNGKey(0))
     _, traj = trainer.rollout(runner.params, trainer.env.params, trainer.tables, runner.policy, runner.key)
     b, n = config.num_envs, config.env.num_agents
-    batch = (traj, runner.policy.policy.carry, np.ones((1, b), np.float32), np.zeros((1, b, n), np.float32), None)
+    batch = (traj, runner.policy.policy.inner.carry, np.ones((1, b), np.float32), np.zeros((1, b, n), np.float32), None)
     grad = jax.value_and_grad(trainer.loss, has_aux=True)
     cost = jax.jit(grad).lower(runner.params, batch, 1.0).compile().cost_analysis()
     xla = (cost[0] if isinstance(cost, (list, tuple)) else cost)["flops"] / (b * n)

@@ -25,7 +25,7 @@ rows), ``NAME.md`` (Markdown tables) and ``NAME.png`` (matplotlib, the optional 
 counts, steps and maps); the default is the full setting. ``--json`` also prints the object.
 
 The trained policy is ``--checkpoint SPEC`` (a run directory, a checkpoint or policy file, or
-``pretrained:NAME``; :func:`separ_jax.driver.load_policy`); the defaults are the shipped
+``pretrained:NAME``; :func:`separ_jax.policy_io.load_policy`); the defaults are the shipped
 policies: ``pretrained:warehouse_small`` / ``pretrained:warehouse_large`` for the two maps of
 ``throughput`` (``--checkpoint MAP=SPEC`` sets one), ``pretrained:warehouse_small`` for
 ``runtime``, ``pretrained:warehouse_large`` for ``ood``, ``pretrained:mazes`` for ``pogema``

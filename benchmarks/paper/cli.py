@@ -8,7 +8,6 @@ stdout gets the Markdown (or, with ``--json``, the JSON object).
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 import time
 from typing import Optional
@@ -25,7 +24,9 @@ class _Parser(argparse.ArgumentParser):
 
 def experiment_module(name: str):
     """The module of experiment ``name`` (``add_arguments``, ``execute``, ``markdown``, ``plot``)."""
-    return importlib.import_module(f"{__package__}.{name}")
+    from benchmarks.paper import ood, pogema, runtime, throughput
+
+    return {"throughput": throughput, "runtime": runtime, "ood": ood, "pogema": pogema}[name]
 
 
 def build_parser() -> argparse.ArgumentParser:

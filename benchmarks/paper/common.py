@@ -8,12 +8,10 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib
 import json
 import math
 import os
 import pathlib
-import sys
 import time
 from typing import Callable, Optional
 
@@ -31,17 +29,11 @@ EPISODES_RANGE = (1, 4096)
 SEED_RANGE = (0, 2**32 - 1)
 
 
-def bench(name: str):
-    """A script module of ``benchmarks/`` (``inference``, ``pogema_suite``, ``machine_info``),
-    imported the way the scripts import each other (``benchmarks/`` on ``sys.path``)."""
-    if str(BENCHMARKS) not in sys.path:
-        sys.path.insert(0, str(BENCHMARKS))
-    return importlib.import_module(name)
-
-
 def machine() -> dict:
-    """The machine facts every benchmark records (:func:`machine_info.machine`)."""
-    return bench("machine_info").machine()
+    """The machine facts every benchmark records (:func:`benchmarks.machine_info.machine`)."""
+    from benchmarks.machine_info import machine as facts
+
+    return facts()
 
 
 # ----------------------------------------------------------------------------- checks
@@ -114,14 +106,14 @@ class TrainedPolicy:
 
 
 def load_trained(spec: str, flag: str = "--checkpoint", cache: Optional[dict] = None) -> TrainedPolicy:
-    """``spec`` loaded by :func:`separ_jax.driver.load_policy` (cached in ``cache`` by spec).
+    """``spec`` loaded by :func:`separ_jax.policy_io.load_policy` (cached in ``cache`` by spec).
 
     Raises:
       InputError: one line naming ``flag`` and the spec (missing file, unknown pretrained name...).
     """
     if cache is not None and spec in cache:
         return cache[spec]
-    from separ_jax.driver import load_policy
+    from separ_jax.policy_io import load_policy
 
     try:
         config, params = load_policy(spec)
@@ -190,7 +182,7 @@ def evaluate_on(env, runs: dict[str, Callable], keys, log: Callable = lambda *_:
     """Every run of ``runs`` on the instances of ``keys [B]`` (one episode each):
     ``{name: metrics means + wall_s}``.
 
-    ``runs``: ``{name: fn(keys) -> metrics [B]}`` (see :func:`separ_runner`, :func:`pibt_runner`);
+    ``runs``: ``{name: fn(keys) -> metrics [B]}`` (see :func:`separ_runner`, :func:`planner_runner`);
     all face the same starts, goals and order streams (:func:`env.rollout.reset_episodes`).
     ``wall_s``: seconds of the run, compile included (one call each).
     """
@@ -207,30 +199,23 @@ def evaluate_on(env, runs: dict[str, Callable], keys, log: Callable = lambda *_:
 
 def separ_runner(policy: TrainedPolicy, env, greedy: bool = True) -> Callable:
     """``fn(keys [B]) -> metrics [B]`` of the trained network on ``env`` (greedy or sampled),
-    through :func:`separ_jax.evaluate.policy_rollout` (any N, any map)."""
+    through :func:`env.rollout.make_evaluation` (any N, any map)."""
     from env.observation import make_observation_tables
-    from separ_jax.evaluate import policy_rollout
+    from env.rollout import make_evaluation
+    from separ_jax.evaluate import separ_policy
 
     tables = make_observation_tables(env)
-    run = policy_rollout(policy.config, env, greedy)
-    return lambda keys: run(policy.params, env.params, tables, keys)
+    run = make_evaluation(env, separ_policy(policy.config, env, "greedy" if greedy else "sample"))
+    return lambda keys: run(policy.params, env.params, tables, keys)[0]
 
 
-def pibt_runner(env) -> Callable:
-    """``fn(keys [B]) -> metrics [B]`` of the PIBT expert (:func:`separ_jax.evaluate.expert_rollout`)."""
-    from separ_jax.evaluate import expert_rollout
-
-    run = expert_rollout(env)
-    return lambda keys: run(env.params, keys)
-
-
-def pibt_swap_runner(env) -> Callable:
-    """``fn(keys [B]) -> metrics [B]`` of PIBT with swap (:mod:`experts.pibt_swap`): the MAPD
-    yardstick that does not gridlock at the warehouse stations as plain PIBT does."""
+def planner_runner(name: str, env) -> Callable:
+    """``fn(keys [B]) -> metrics [B]`` of planner ``name`` of :mod:`experts.registry` (``pibt``,
+    ``pibt_swap``, ...) on ``env``: :func:`env.rollout.make_evaluation` of its policy."""
     from env.rollout import make_evaluation
-    from experts.policies import PIBTSwapPolicy
+    from experts.registry import make_policy
 
-    run = make_evaluation(env, PIBTSwapPolicy(env.num_agents))
+    run = make_evaluation(env, make_policy(name, env))
     return lambda keys: run(None, env.params, None, keys)[0]
 
 

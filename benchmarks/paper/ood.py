@@ -15,7 +15,7 @@ import argparse
 from typing import Callable, Optional
 
 from .common import (TrainedPolicy, add_episode_arguments, episode_settings, evaluate_on, load_trained, mapd_env,
-                     md_table, pibt_runner, pibt_swap_runner, ratio, separ_runner)
+                     md_table, planner_runner, ratio, separ_runner)
 from . import plotting
 
 NAME = "ood"
@@ -23,6 +23,8 @@ MAPS = ("warehouse_huge", "warehouse_huge2", "warehouse_huge3")
 DEFAULT_CHECKPOINT = "pretrained:warehouse_large"
 FULL = {"maps": list(MAPS), "agents": [32, 64, 128, 256, 512], "steps": 2000, "episodes": 5}
 QUICK = {"maps": ["warehouse_huge", "warehouse_huge3"], "agents": [32], "steps": 64, "episodes": 1}
+BASELINES = ("pibt", "pibt_swap")
+"""The planners of :mod:`experts.registry` SePar is normalised by (``separ_over_NAME``)."""
 PAPER = ("SePar paper: trained on warehouse_small / warehouse_large, normalised by LaCAM2 on the huge maps; "
          "well above SCRIMP, a notable gap to LaCAM2, weakest on warehouse_huge3 (a different layout)")
 
@@ -62,8 +64,8 @@ def run(policy: TrainedPolicy, maps: list[str], agents: list[int], steps: int, e
         for n in agents:
             log(f"  {map_name} N={n}")
             env = mapd_env(policy, map_name, n, steps, grids)
-            results = evaluate_on(env, {"separ_greedy": separ_runner(policy, env, True), "pibt": pibt_runner(env),
-                                        "pibt_swap": pibt_swap_runner(env)}, keys, log)
+            runs = {"separ_greedy": separ_runner(policy, env, True), **{b: planner_runner(b, env) for b in BASELINES}}
+            results = evaluate_on(env, runs, keys, log)
             for name, m in results.items():
                 rows.append({"map": map_name, "agents": n, "policy": name, "throughput": m["throughput"],
                              "throughput_std": m["throughput_std"], "deliveries_per_step": m["deliveries_per_step"],
@@ -71,8 +73,7 @@ def run(policy: TrainedPolicy, maps: list[str], agents: list[int], steps: int, e
                              "episodes": m["episodes"], "wall_s": m["wall_s"]})
             separ_tp = results["separ_greedy"]["throughput"]
             normalised.append({"map": map_name, "agents": n,
-                               "separ_over_pibt": ratio(separ_tp, results["pibt"]["throughput"]),
-                               "separ_over_pibt_swap": ratio(separ_tp, results["pibt_swap"]["throughput"])})
+                               **{f"separ_over_{b}": ratio(separ_tp, results[b]["throughput"]) for b in BASELINES}})
     return {
         "experiment": NAME,
         "settings": {"maps": maps, "agents": agents, "steps": steps, "episodes": episodes, "seed": seed, "task": "mapd",

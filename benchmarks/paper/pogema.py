@@ -7,7 +7,7 @@ explicit starts and goals (lifelong: each agent's goal sequence) of scenario see
 ``validation-mazes-seed-XXX`` map, and of seeds 0..127 of ``wfi_warehouse``; the environment
 settings of the ``*-eval-config.yaml`` (128 steps; warehouse lifelong 256; collision rule
 ``pogema_soft``). All instances of one (set, N) run as one vmapped rollout (maps padded with
-obstacles to a common size: no move changes, :mod:`experts.batching`).
+obstacles to a common size: no move changes, :mod:`env.padding`).
 
 Policies per (set, N):
 
@@ -36,13 +36,15 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .common import (AGENTS_RANGE, SHARED, TrainedPolicy, anchor_series, bench, check_counts, checkpoint_specs,
-                     load_trained, md_table, pick, ratio, read_anchors)
+from .common import (AGENTS_RANGE, SHARED, TrainedPolicy, anchor_series, check_counts, checkpoint_specs, load_trained,
+                     md_table, pick, ratio, read_anchors)
 from . import plotting
 from env.errors import InputError
 
 NAME = "pogema"
 DEFAULT_CHECKPOINT = "pretrained:mazes"
+BASELINE = "pibt"
+"""The planner of :mod:`experts.registry` every row is compared with (``ratio_to_pibt``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,7 +113,8 @@ def load_batch(root, bset: BenchmarkSet, agents: int, instances: list[tuple[str,
     from env.environment import Environment
     from env.observation import make_observation_tables
     from env.scenarios import pogema_env_config, pogema_instance
-    from experts.batching import pad_map, stack_params
+    from env.padding import pad_map
+    from experts.batching import stack_params
 
     root = pathlib.Path(root)
     config = pogema_env_config(str(root / f"{bset.prefix}-eval-config.yaml"), agents)
@@ -142,9 +145,10 @@ def batch_metrics(metrics: dict, task: str, agents: int, steps: int) -> dict:
     return out
 
 
-def evaluate_batch(batch: PogemaBatch, policy: Optional[TrainedPolicy], seed: int = 0) -> dict:
+def evaluate_batch(batch: PogemaBatch, policy: Optional[TrainedPolicy], seed: int = 0, planner: str = BASELINE) -> dict:
     """One episode of every instance of ``batch`` under ``policy`` (a trained SePar, greedy), or
-    PIBT with ``policy=None``; the keys are the suite's (``split(key(seed), B)``).
+    with ``policy=None`` the registry's ``planner`` (default :data:`BASELINE`); the keys are the
+    suite's (``split(key(seed), B)``).
 
     Returns the row: :func:`batch_metrics` plus ``maps`` (B), ``steps`` and ``wall_s`` (seconds of
     the whole evaluation, compile included: the runtime experiment times decisions).
@@ -152,11 +156,11 @@ def evaluate_batch(batch: PogemaBatch, policy: Optional[TrainedPolicy], seed: in
     import jax
 
     from env.rollout import make_evaluation
-    from experts.policies import PIBTPolicy
+    from experts.registry import make_policy
     from separ_jax.evaluate import separ_policy
 
     if policy is None:
-        actor, params, tables = PIBTPolicy(batch.agents), None, None
+        actor, params, tables = make_policy(planner, batch.env), None, None
     else:
         actor, params, tables = separ_policy(policy.config, batch.env, "greedy"), policy.params, batch.tables
     run = make_evaluation(batch.env, actor, batch.steps, params_axis=0)
@@ -269,7 +273,8 @@ def run(policies: dict[str, TrainedPolicy], sets: list[str], agents: dict[str, l
       agents, policy, maps, steps`` and the metrics above, ``ratio_to_pibt``, timings), ``anchors``
       (per set, :func:`anchors_of`), ``paper``.
     """
-    suite = bench("pogema_suite")
+    from benchmarks import pogema_suite as suite
+
     root = pathlib.Path(root)
     rows = []
     for name in sets:
@@ -281,24 +286,25 @@ def run(policies: dict[str, TrainedPolicy], sets: list[str], agents: dict[str, l
             here = []
             if bset.family == "mazes":
                 map_names = [m for m, _ in instances]
-                here.append(_suite_row(suite.run_setting(bset.task, n, map_names, family_root, seed=seed), name))
+                here.append(_suite_row(suite.run_setting(bset.task, n, map_names, family_root, seed=seed,
+                                                         planner=BASELINE), name))
                 if lacam and bset.task == "mapf":
                     here.append(_suite_row(suite.run_setting(bset.task, n, map_names, family_root, seed=seed,
                                                              planner="lacam", lacam_iterations=lacam_iterations), name))
             batch = load_batch(family_root, bset, n, instances)
             if bset.family != "mazes":
-                here.append({"set": name, "task": bset.task, "agents": n, "policy": "pibt",
+                here.append({"set": name, "task": bset.task, "agents": n, "policy": BASELINE,
                              **evaluate_batch(batch, None, seed)})
             here.append({"set": name, "task": bset.task, "agents": n, "policy": "separ_greedy",
                          **evaluate_batch(batch, policies[bset.family], seed)})
-            pibt = next(r for r in here if r["policy"] == "pibt")
+            base = next(r for r in here if r["policy"] == BASELINE)
             for r in here:
                 if bset.task == "mapf":
-                    r["ratio_to_pibt"] = ratio(r["success"], pibt["success"])
-                    r["soc_ratio_to_pibt"] = ratio(r["soc"], pibt["soc"])
+                    r[f"ratio_to_{BASELINE}"] = ratio(r["success"], base["success"])
+                    r[f"soc_ratio_to_{BASELINE}"] = ratio(r["soc"], base["soc"])
                     log(f"    {r['policy']:14s} success {r['success']:.3f} SoC {r['soc']:.1f}")
                 else:
-                    r["ratio_to_pibt"] = ratio(r["throughput"], pibt["throughput"])
+                    r[f"ratio_to_{BASELINE}"] = ratio(r["throughput"], base["throughput"])
                     log(f"    {r['policy']:14s} throughput {r['throughput']:.3f}")
             rows += here
     return {

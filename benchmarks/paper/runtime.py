@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from typing import Callable, Optional
 
-from .common import AGENTS_RANGE, EPISODES_RANGE, TrainedPolicy, bench, check_counts, load_trained, md_table, pick
+from .common import AGENTS_RANGE, EPISODES_RANGE, TrainedPolicy, check_counts, load_trained, md_table, pick
 from . import plotting
 
 NAME = "runtime"
@@ -64,9 +64,9 @@ def run(policy: TrainedPolicy, agents: list[int], map_name: str = "warehouse_sma
     :func:`benchmarks.inference.measure_model`), ``fits`` (``k_separ``, ``k_pibt``,
     ``k_separ_with_observe``: exponents, ``None`` with fewer than two N), ``anchors``, ``paper``.
     """
+    from benchmarks import inference
     from separ_jax.model.api import SeparModel
 
-    inference = bench("inference")
     cfg = policy.config
     model = SeparModel(cfg.model.model_config(cfg.env.fov))
     rows = []

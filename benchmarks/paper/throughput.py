@@ -36,8 +36,8 @@ from typing import Callable, Optional
 from env.errors import InputError
 
 from .common import (TrainedPolicy, add_episode_arguments, checkpoint_specs, episode_settings, evaluate_on,
-                     load_trained, mapd_env, md_table, named_specs, pibt_runner, pibt_swap_runner, ratio,
-                     separ_runner, split_assignment)
+                     load_trained, mapd_env, md_table, named_specs, planner_runner, ratio, separ_runner,
+                     split_assignment)
 from . import plotting
 
 NAME = "throughput"
@@ -45,6 +45,9 @@ MAPS = ("warehouse_small", "warehouse_large")
 DEFAULT_CHECKPOINTS = {"warehouse_small": "pretrained:warehouse_small", "warehouse_large": "pretrained:warehouse_large"}
 FULL = {"maps": list(MAPS), "agents": [32, 64, 128, 256, 512], "steps": 2000, "episodes": 5}
 QUICK = {"maps": ["warehouse_small"], "agents": [32], "steps": 64, "episodes": 1}
+BASELINES = {"pibt": "the PIBT expert", "pibt_swap": "PIBT with swap (experts/pibt_swap.py)"}
+"""The planners of :mod:`experts.registry` run beside SePar (name -> what it is); every row has
+``ratio_to_NAME`` = its throughput / that planner's on the same instances."""
 
 ABLATIONS = {
     "rl_only": "no checkpoint given: train one with `separ train --preset rl_only --set env.map=MAP` and pass "
@@ -161,8 +164,7 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
             **({"separ_sampled": "sampled actions, as trained"} if sampled else {}),
             **({shield_name: f"greedy, shield {'off' if policy.config.model.shield else 'on'}"}
                if other_shield else {}),
-            "pibt": "the PIBT expert",
-            "pibt_swap": "PIBT with swap (experts/pibt_swap.py)",
+            **BASELINES,
             **{name: f"ablation {name}, greedy as trained" for name, a in ablations.items() if map_name in a},
         }
         for n in agents:
@@ -176,17 +178,14 @@ def run(policies: dict[str, TrainedPolicy], maps: list[str], agents: list[int], 
             for name, per_map in ablations.items():
                 if map_name in per_map:  # the same env: the same instances
                     runs[name] = separ_runner(per_map[map_name], env, True)
-            runs["pibt"] = pibt_runner(env)
-            runs["pibt_swap"] = pibt_swap_runner(env)
+            runs.update({name: planner_runner(name, env) for name in BASELINES})
             results = evaluate_on(env, runs, keys, log)
-            pibt_tp, swap_tp = results["pibt"]["throughput"], results["pibt_swap"]["throughput"]
             for name, m in results.items():
                 rows.append({"map": map_name, "agents": n, "policy": name, "throughput": m["throughput"],
                              "throughput_std": m["throughput_std"], "deliveries_per_step": m["deliveries_per_step"],
                              "collisions": m["collisions"], "blocked_per_agent_step": m["blocked_per_agent_step"],
                              "episodes": m["episodes"], "wall_s": m["wall_s"],
-                             "ratio_to_pibt": ratio(m["throughput"], pibt_tp),
-                             "ratio_to_pibt_swap": ratio(m["throughput"], swap_tp)})
+                             **{f"ratio_to_{b}": ratio(m["throughput"], results[b]["throughput"]) for b in BASELINES}})
     ablation_report = {name: {"available": True, **next(iter(per_map.values())).describe(),
                               "maps": {m: p.describe() for m, p in per_map.items()}}
                        for name, per_map in ablations.items() if per_map}
@@ -213,11 +212,12 @@ def _policies_in(rows: list[dict], map_name: str) -> list[str]:
 
 
 def _percents(name: str, row: dict) -> str:
-    """`` (x% / y%)``: the row's throughput against PIBT's and PIBT with swap's ("" for those two)."""
-    if name in ("pibt", "pibt_swap"):
+    """`` (x% / y%)``: the row's throughput against each baseline's, PIBT's and PIBT with swap's
+    ("" for the baselines themselves)."""
+    if name in BASELINES:
         return ""
     pct = lambda x: "-" if x is None else f"{100 * x:.0f}%"
-    return f" ({pct(row.get('ratio_to_pibt'))} / {pct(row.get('ratio_to_pibt_swap'))})"
+    return " (" + " / ".join(pct(row.get(f"ratio_to_{b}")) for b in BASELINES) + ")"
 
 
 def markdown(result: dict) -> str:
@@ -269,12 +269,12 @@ def plot(result: dict, path: str) -> Optional[str]:
         tops.append(plotting.Panel(f"{map_name}: MAPD throughput", "agents", "goals per step", series("throughput"),
                                    logx=True, xticks=s["agents"], ylim=(0, None)))
         bottoms.append(plotting.Panel(f"{map_name}: fraction of PIBT", "agents", "throughput / PIBT's",
-                                      series("ratio_to_pibt", skip=("pibt", "pibt_swap")), logx=True,
+                                      series("ratio_to_pibt", skip=tuple(BASELINES)), logx=True,
                                       xticks=s["agents"], hline=1.0, ylim=(0, None)))
         if any("ratio_to_pibt_swap" in r for r in rows):
             swaps.append(plotting.Panel(f"{map_name}: fraction of PIBT with swap", "agents",
                                         "throughput / PIBT with swap's",
-                                        series("ratio_to_pibt_swap", skip=("pibt", "pibt_swap")), logx=True,
+                                        series("ratio_to_pibt_swap", skip=tuple(BASELINES)), logx=True,
                                         xticks=s["agents"], hline=1.0, ylim=(0, None)))
     return plotting.line_plot(path, tops + bottoms + swaps, f"MAPD throughput, {s['steps']}-step episodes "
                                                     f"(no published per-N baselines for these maps)",

@@ -16,6 +16,7 @@ from separ_jax.commands.env_args import (RANGES, add_env_arguments, check_agent_
 
 
 def register(subparsers) -> None:
+    """Adds ``demo`` and its arguments to the ``separ`` subparsers."""
     p = subparsers.add_parser("demo", help="run the environment with random actions and print throughput",
                               description=__doc__.split("\n\n")[0])
     add_env_arguments(p, map_default="warehouse_small", agents_default=64, steps_default=256,
@@ -30,6 +31,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Runs the demo (one compile, then one timed batch of rollouts); prints text or JSON, returns 0."""
     # The counts first: before importing jax, and before the scenario, which reads --agents.
     check_env_args(args)
     check_count("--batch", args.batch, *RANGES["batch"])
@@ -56,9 +58,9 @@ def run(args: argparse.Namespace) -> int:
     env = Environment(grid_map, config, instance=instance, orders=orders, distances=False)
 
     from env.rollout import make_evaluation
-    from experts.policies import RandomPolicy
+    from experts.registry import make_policy
 
-    evaluation = make_evaluation(env, RandomPolicy(env.num_agents), args.steps)
+    evaluation = make_evaluation(env, make_policy("random", env), args.steps)
 
     def rollout(params, key):  # the batch's instances are the episode keys of one key
         return evaluation(None, params, None, jax.random.split(key, args.batch))[0]

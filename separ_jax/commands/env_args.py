@@ -1,35 +1,19 @@
 """The environment arguments shared by the commands that build an environment (demo, eval, render).
 
-One declaration of ``--map --agents --steps --task --collision --seed`` (defaults per command),
-whose choice lists are env/types.py's (``TASKS``, ``COLLISION_RULES``), one check of them, and
-one way from the parsed arguments to an :class:`env.types.EnvConfig`::
+One declaration of ``--map --agents --steps --task --collision --seed --max-goal-cells``
+(defaults per command), one check of them, and one way from the parsed arguments to an
+:class:`env.types.EnvConfig`::
 
     add_env_arguments(p, map_default="warehouse_small", agents_default=8, steps_default=32)
     ...
     config = env_config_from_args(args)          # EnvConfig(num_agents=args.agents, ...)
 
-The choice lists are read from env/types.py only when argparse needs them (a value to check,
-a help page to format): importing env.types imports jax (about 2 s), and every ``separ`` call
-builds every command's parser, so ``separ --help`` and argument errors would otherwise wait for it.
-
-**Every count has a range** (:data:`RANGES`), shown in its ``--help`` text and checked before
-any map is loaded or any array allocated (:func:`check_count`, one line naming the flag and the
-range, exit 2), so a typo like ``--steps 99999999999`` is an error, not an overflow traceback
-or a silent many-gigabyte allocation. The ranges cover the paper's experiments with room to
-spare:
-
-* ``--agents`` 1..32768 (2^15; the paper goes to 512; the env further rejects more agents
-  than the map has start cells);
-* ``--steps`` 1..10,000,000 (10^7: 20,000-step episodes and far beyond; evaluations stream in
-  chunks, so memory does not grow with it; ``separ render`` keeps every frame and allows
-  1..1000);
-* ``--seed`` 0..4294967295 (2^32 - 1: a PRNG key holds 32 bits of seed, larger values would
-  silently alias smaller ones);
-* ``--episodes`` / ``--batch`` 1..4096 environments in parallel, and agents x environments at
-  most 2^20 (1,048,576 agent slots: one 13 x 11 x 11 float observation each is already about
-  6.6 GB);
-* ``--max-goal-cells`` 0..16777216 (2^24; 0 = no limit; ``EnvConfig.max_goal_cells``, passed
-  on only where :class:`env.types.EnvConfig` has the field).
+Every count has a range (:data:`RANGES`), shown in its ``--help`` and checked before any map is
+loaded or array allocated (:func:`check_count`: one line naming the flag, exit 2), so a typo
+like ``--steps 99999999999`` is an error, not an overflow or a huge allocation. The choice
+lists come from env/types.py (``TASKS``, ``COLLISION_RULES``) only when argparse needs them
+(:class:`LazyChoices`): importing env.types imports jax, and every ``separ`` call builds every
+command's parser, so ``separ --help`` would otherwise wait for it.
 """
 
 from __future__ import annotations
@@ -92,7 +76,6 @@ def _default(help_text: str, default) -> str:
     return help_text if default is None else help_text + " (default: %(default)s)"
 
 
-# The documented range (inclusive) of every count argument of every command, by flag name.
 RANGES: dict[str, tuple[int, int]] = {
     "agents": (1, 2**15),
     "steps": (1, 10**7),
@@ -101,6 +84,13 @@ RANGES: dict[str, tuple[int, int]] = {
     "batch": (1, 4096),
     "max_goal_cells": (0, 2**24),
 }
+"""The inclusive range of every count argument of every command, by flag name; they cover the
+paper's experiments with room to spare. ``agents`` (the env further rejects more agents than
+start cells); ``steps`` (evaluations stream in chunks, so memory does not grow with it; ``separ
+render`` allows :data:`RENDER_STEPS_MAX`); ``seed`` (a PRNG key holds 32 bits of seed, larger
+values would alias smaller ones); ``episodes`` / ``batch``: environments in parallel, with
+agents x environments at most :data:`MAX_AGENT_SLOTS` (one float32 ``NUM_CHANNELS x 11 x 11``
+observation per slot already takes gigabytes); ``max_goal_cells`` (0 = no limit)."""
 RENDER_STEPS_MAX = 1000  # separ render keeps every state and every GIF frame in memory
 MAX_AGENT_SLOTS = 2**20  # agents x parallel environments
 

@@ -2,24 +2,21 @@
 
     separ eval --policy expert --map warehouse_small --agents 64 --steps 256 [--task mapd]
                [--collision stay] [--seed 0] [--episodes 1] [--json]
+    separ eval --checkpoint pretrained:warehouse_small --map warehouse_small --agents 64
 
-Policies: ``expert`` (the jittable PIBT of :mod:`experts.pibt`), ``pibt_swap`` (PIBT with lacam3's
-swap operation, :mod:`experts.pibt_swap`: MAPD's yardstick, which does not gridlock), ``random``
-(uniform over the five actions, a floor), ``lacam`` (the complete planner of :mod:`experts.lacam` as
-:class:`experts.policies.LaCAMPolicy`: in ``mapf`` one search at the first step, its plan
-executed, the search's horizon the episode; in ``lmapf`` a search to the current goals every
-:data:`LACAM_REPLAN_EVERY` steps, its first steps executed; PIBT wherever no plan was found within
-the :data:`LACAM_ITERATIONS` budget; not ``mapd``, whose idle agents have no goal), or a trained policy with ``--checkpoint DIR|FILE`` (greedy and sampled,
-beside the expert on the same instances: :func:`separ_jax.evaluate.compare_with_expert`);
-``--policy`` and ``--checkpoint`` exclude each other.
+``--policy`` is any planner of :mod:`experts.registry` (``expert`` is PIBT) with the registry's
+budgets, refused in one line for a task it does not support; ``--checkpoint DIR|FILE|pretrained:NAME``
+is a trained policy, evaluated greedy and sampled beside the expert on the same instances
+(:func:`separ_jax.evaluate.compare_with_expert`). Either is rolled out by
+:func:`env.rollout.make_evaluation` (``--episodes`` environments in parallel, one episode each on
+the instances of ``--seed``, chunks of at most 1,024 steps, so memory does not grow with
+``--steps``).
 
-Reported (means over ``--episodes`` environments rolled out in parallel, one episode each on
-the instances of ``--seed``: :func:`env.rollout.make_evaluation`, jitted chunks of at most 1,024
-steps, so memory does not grow with ``--steps``): ``throughput`` (goals reached per step; MAPD
-counts pickups and drop-offs), ``deliveries_per_step``, ``collisions`` (blocked moves per
-episode), ``ms_per_step`` (wall-clock milliseconds per environment step after compilation:
-rollout time / (steps × episodes)), and for ``mapf`` ``success`` (fraction of episodes with
-every agent on its goal), ``soc`` and ``makespan``.
+Reported (means over episodes): ``throughput`` (goals reached per step; MAPD counts pickups and
+drop-offs), ``deliveries_per_step``, ``collisions`` (blocked moves per episode), ``ms_per_step``
+(wall-clock milliseconds per environment step after compilation: rollout time / (steps ×
+episodes)), and for ``mapf`` ``success`` (fraction of episodes with every agent on its goal),
+``soc`` and ``makespan``.
 """
 
 from __future__ import annotations
@@ -34,31 +31,26 @@ from separ_jax.commands.env_args import (RANGES, add_env_arguments, check_agent_
 if TYPE_CHECKING:
     from env.types import EnvConfig
 
-POLICIES = ("expert", "random", "lacam", "pibt_swap")
 
-LACAM_ITERATIONS = 4096
-"""``--policy lacam``: the search's iteration and node budget."""
+def _policy_choices():
+    """The planners of :mod:`experts.registry` and their aliases (read at each use)."""
+    from experts.registry import NameView
 
-LACAM_REPLAN_EVERY = 16
-"""``--policy lacam`` in ``lmapf``: steps between searches."""
-
-LACAM_MAX_LENGTH = 1024
-"""``--policy lacam``: the longest plan kept (longer ones are followed for this many steps)."""
+    return NameView(aliases=True)
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "eval",
-        help="evaluate a policy (the PIBT expert, random) on a map",
-        description=("Roll out a policy (the PIBT expert, uniform random, or a trained checkpoint) on a map and report "
+        help="evaluate a policy (a planner or a trained checkpoint) on a map",
+        description=("Roll out a policy (a registered planner or a trained checkpoint) on a map and report "
                      "throughput, deliveries per step, collisions and ms per env-step; for mapf also "
                      "success, sum of costs and makespan."),
     )
     # The policy source: a named baseline or a trained checkpoint, never both.
     source = p.add_mutually_exclusive_group()
-    source.add_argument("--policy", choices=POLICIES, default=None,
-                        help="a baseline policy: expert (PIBT), random, lacam or pibt_swap (PIBT with swap) "
-                             "(default: expert)")
+    source.add_argument("--policy", choices=_policy_choices(), default=None, metavar="PLANNER",
+                        help="a planner of experts/registry.py: %(choices)s (expert = pibt; default: expert)")
     source.add_argument("--checkpoint", metavar="DIR|FILE",
                         help="a trained policy (run directory or checkpoint file): evaluated greedy and "
                              "sampled, beside the expert, on the same instances")
@@ -76,10 +68,14 @@ def check_args(args: argparse.Namespace) -> None:
     check_env_args(args)
     check_count("--episodes", args.episodes, *RANGES["episodes"])
     check_agent_slots(args.agents, args.episodes, "--episodes")
-    if getattr(args, "policy", None) == "lacam" and args.task == "mapd":
+    if getattr(args, "policy", None):
         from env.errors import InputError
+        from experts.registry import check_task
 
-        raise InputError("--policy lacam plans every agent to its goal: --task mapf or lmapf (mapd has idle agents)")
+        try:
+            check_task(args.policy, args.task)
+        except InputError as e:
+            raise InputError(f"--policy {e}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -114,14 +110,15 @@ def run(args: argparse.Namespace) -> int:
 
 
 def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int = 0, episodes: int = 1) -> dict:
-    """Rolls out a baseline policy and returns the report (see the module docstring).
+    """Rolls out planner ``policy`` (a name of :mod:`experts.registry`) and returns the report
+    (see the module docstring).
 
     Args:
-      policy: ``expert``, ``random``, ``pibt_swap`` or ``lacam`` (mapf/lmapf). map_spec: a map spec (see ``env.map_specs.load_map``).
+      policy: a registered planner (or ``expert``). map_spec: a map spec (``env.map_specs.load_map``).
       config: the :class:`env.types.EnvConfig` of the episodes (agents N, steps T, task, ...).
       seed: PRNG seed of the instances. episodes: B episodes run in parallel.
     Raises:
-      InputError: bad map, or a task the map cannot host (e.g. more agents than free cells).
+      InputError: bad map, a task the map cannot host or the planner does not support.
     """
     import time
 
@@ -131,23 +128,12 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     from env.environment import Environment
     from env.map_specs import load_map
     from env.rollout import make_evaluation
-    from experts.policies import baseline_policy
+    from experts.registry import make_policy
 
-    agents, steps, task, collision = config.num_agents, config.max_steps, config.task, config.collision
+    agents, steps, task = config.num_agents, config.max_steps, config.task
     grid_map = load_map(map_spec)
     env = Environment(grid_map, config)
-    # The chunked evaluation (env.rollout.make_evaluation): memory independent of --steps, and
-    # the same instances and results as one scan over the episode (baseline_rollout's).
-    lacam_config = None
-    if policy == "lacam":
-        from experts.lacam import LaCAMConfig
-
-        length = min(steps, LACAM_MAX_LENGTH)
-        lacam_config = LaCAMConfig(max_nodes=LACAM_ITERATIONS, max_iterations=LACAM_ITERATIONS, max_length=length,
-                                   horizon=steps if task == "mapf" and steps <= LACAM_MAX_LENGTH else 0)
-    actor = baseline_policy("pibt" if policy == "expert" else policy, env.num_agents, lacam_config,
-                            replan_every=0 if task == "mapf" else LACAM_REPLAN_EVERY)
-    evaluation = make_evaluation(env, actor, steps)
+    evaluation = make_evaluation(env, make_policy(policy, env), steps)
     run = lambda params, keys: evaluation(None, params, None, keys)[:2]  # (metrics, done_step)
     keys = jax.random.split(jax.random.key(seed), episodes)
     t0 = time.perf_counter()
@@ -160,7 +146,8 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     steps_done = np.asarray(done_step, np.float64)  # mapf may end early
     report = {
         "policy": policy, "map": grid_map.name, "height": grid_map.height, "width": grid_map.width,
-        "task": task, "agents": agents, "steps": steps, "episodes": episodes, "collision": collision, "seed": seed,
+        "task": task, "agents": agents, "steps": steps, "episodes": episodes, "collision": config.collision,
+        "seed": seed,
         "throughput": float(np.mean(np.asarray(metrics["goals_reached"]) / steps_done)),
         "deliveries_per_step": float(np.mean(np.asarray(metrics["deliveries"]) / steps_done)),
         "collisions": float(np.mean(metrics["collisions"])),
@@ -180,14 +167,15 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
 def _run_checkpoint(args: argparse.Namespace) -> int:
     """``--checkpoint``: the trained policy (greedy, sampled) and the expert on the same instances."""
     from env.map_specs import load_map
-    from separ_jax.driver import load_policy
-    from separ_jax.evaluate import compare_with_expert
+    from separ_jax.policy_io import load_policy
+    from separ_jax.evaluate import Instances, compare_with_expert
 
     check_args(args)
     config, params = load_policy(args.checkpoint)
-    report = compare_with_expert(config, params, grid_map=load_map(args.map), agents=args.agents, steps=args.steps,
-                                 episodes=args.episodes, seed=args.seed, task=args.task, collision=args.collision,
-                                 max_goal_cells=args.max_goal_cells or None)  # 0: the checkpoint's own
+    instances = Instances(grid_map=load_map(args.map), agents=args.agents, steps=args.steps, episodes=args.episodes,
+                          seed=args.seed, task=args.task, collision=args.collision,
+                          max_goal_cells=args.max_goal_cells or None)  # 0: the checkpoint's own
+    report = compare_with_expert(config, params, instances)
     if args.json:
         print(json.dumps(report))
         return 0

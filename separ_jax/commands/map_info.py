@@ -10,6 +10,7 @@ from separ_jax.commands.env_args import MAP_HELP
 
 
 def register(subparsers) -> None:
+    """Adds ``map-info`` and its arguments to the ``separ`` subparsers."""
     p = subparsers.add_parser(
         "map-info",
         help="print a map's size, free cells, pickups/drop-offs, corridors and PFCI",
@@ -28,6 +29,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Prints :func:`env.analysis.map_stats` of ``args.map`` as text or JSON; returns 0."""
     from env.analysis import map_stats
     from env.map_specs import load_map
 

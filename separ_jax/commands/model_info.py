@@ -22,7 +22,7 @@ def _preset_names():
 
 
 def register(subparsers) -> None:
-    # No model import here: ``separ --help`` must not pay for importing jax.
+    """Adds ``model-info`` and its arguments (no model import: ``separ --help`` stays jax-free)."""
     p = subparsers.add_parser("model-info",
                               help="print parameter counts and FLOPs of a model preset",
                               description=__doc__.split("\n\n")[0])
@@ -105,6 +105,7 @@ def _fmt(x: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Prints :func:`model_info` of the arguments as text or JSON; returns 0."""
     info = model_info(args.preset, args.fov, args.agents, args.batch, args.steps, args.minibatches,
                       args.remat)
     if args.json:

@@ -14,7 +14,15 @@ import os
 from separ_jax.commands.env_args import (RENDER_STEPS_MAX, add_env_arguments, check_count, check_env_args,
                                         env_config_from_args, ranged_help)
 
-POLICIES = ("random", "expert")
+
+
+def _policy_choices():
+    """The planners of :mod:`experts.registry` and their aliases (read at each use)."""
+    from experts.registry import NameView
+
+    return NameView(aliases=True)
+
+
 FORMATS = (".gif", ".png")
 # Ranges (inclusive) of render's own counts; --agents/--steps/--seed are env_args.RANGES's
 # (--steps at most RENDER_STEPS_MAX: every state and every frame is held in memory).
@@ -31,8 +39,8 @@ def register(subparsers) -> None:
     add_env_arguments(p, map_default="warehouse_small", agents_default=8, steps_default=32,
                       steps_help="steps to roll out (every state and GIF frame is kept in memory)",
                       seed_help="PRNG seed of starts, goals, orders and the random actions", steps_max=RENDER_STEPS_MAX)
-    p.add_argument("--policy", choices=POLICIES, default="random",
-                   help="random actions, or the PIBT expert (experts/pibt.py) (default: %(default)s)")
+    p.add_argument("--policy", choices=_policy_choices(), default="random", metavar="PLANNER",
+                   help="a planner of experts/registry.py: %(choices)s (expert = pibt; default: %(default)s)")
     p.add_argument("--out", required=True, metavar="FILE", help="output image: FILE.gif (animation) or FILE.png (final state)")
     p.add_argument("--fov", type=int, default=None, metavar="M",
                    help=ranged_help("outline agent 0's M x M field of view; odd", *FOV_RANGE))
@@ -59,6 +67,12 @@ def _check_args(args: argparse.Namespace) -> str:
     if not os.path.isdir(folder):
         raise InputError(f"--out {args.out}: the folder {folder} does not exist")
     check_env_args(args)
+    from experts.registry import check_task
+
+    try:
+        check_task(args.policy, args.task)
+    except InputError as e:
+        raise InputError(f"--policy {e}") from None
     check_count("--trail", args.trail, *TRAIL_RANGE)
     if not 0 < args.fps <= MAX_FPS:  # also rejects nan
         raise InputError(f"--fps: must be a number with 0 < FPS <= {MAX_FPS:g}, got {args.fps}")
@@ -83,8 +97,8 @@ def rollout_states(env, policy: str, steps: int, key):
     instance ``separ eval`` plays for that key.
 
     Args:
-      env: :class:`env.environment.Environment` (built with distances for ``expert``).
-      policy: ``random`` or ``expert``; steps: T; key: PRNG key.
+      env: :class:`env.environment.Environment` (with distance tables where the planner needs them).
+      policy: a planner of :mod:`experts.registry`; steps: T; key: PRNG key.
     Returns:
       :class:`env.types.EnvState` with a leading ``[T + 1]`` axis (initial state first).
     """
@@ -92,9 +106,9 @@ def rollout_states(env, policy: str, steps: int, key):
     import jax.numpy as jnp
 
     from env.rollout import make_rollout, reset_episodes
-    from experts.policies import baseline_policy
+    from experts.registry import make_policy
 
-    actor = baseline_policy(policy, env.num_agents)
+    actor = make_policy(policy, env)
     rollout = make_rollout(env, actor, steps, emit=lambda s: s.state)
 
     @jax.jit
@@ -124,7 +138,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--cell {args.cell}: the {grid_map.height} x {grid_map.width} map would be {side} px "
                          f"on its long side, at most {MAX_IMAGE_SIDE}")
     config = env_config_from_args(args)
-    env = Environment(grid_map, config, distances=args.policy == "expert")
+    from experts.registry import planner_spec
+
+    env = Environment(grid_map, config, distances=planner_spec(args.policy).needs_distances)
     states = rollout_states(env, args.policy, args.steps, jax.random.key(args.seed))
     if ext == ".gif":
         render.save_gif(env, states, args.out, cell=args.cell, trail_length=args.trail, fps=args.fps, fov=args.fov)

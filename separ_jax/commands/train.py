@@ -157,14 +157,14 @@ def _train(args: argparse.Namespace, config, writer: bool = True) -> int:
         import jax
 
         from separ_jax import multihost
-        from separ_jax.evaluate import compare_with_expert
+        from separ_jax.evaluate import Instances, compare_with_expert
 
         params = result.runner.params
         if multihost.active():
             # Host copies of the replicated parameters: the evaluation runs on this process's own
             # device. Every process evaluates alike, so all of them end (and shut down) together.
             params = jax.device_get(params)
-        report = compare_with_expert(config, params, episodes=config.eval_episodes, seed=config.seed + 1,
+        report = compare_with_expert(config, params, Instances(episodes=config.eval_episodes, seed=config.seed + 1),
                                      sampled=False)
         if not writer:
             return 0

@@ -10,16 +10,14 @@ Typical use (rollout step, then PPO / BC update)::
     ev = model.evaluate(params, obs, carry, reset, agent_mask, order, out.actions)
     # ev.log_probs == out.log_probs (to 1e-5): the training pass reproduces the behaviour policy
 
-Shapes: ``obs [B, N, 13, m, m]`` (float32, bfloat16 or uint8; cast to float32 inside),
-``reset, agent_mask [B, N]`` bool, ``order [B, N]`` int32 permutation (position -> agent),
-``actions [B, N]`` int32 in 0..4. Every per-agent output is in **agent-index layout**
-(``x[b, i]`` is agent i's), whatever the order; padded agents (``agent_mask`` False) get NOOP,
-log-prob 0, entropy 0 and value 0, and change nothing for the real agents.
-
-``reset[b, i]`` True means: this observation starts a new episode for agent i, so its LSTM carry
-is zeroed before the step. ``carry`` is the :class:`LSTMCarry` returned by the previous call (or
-:meth:`SeparModel.initial_carry`). For PPO with the recurrent extractor, store the carry that went
-*into* each rollout and replay it with :meth:`SeparModel.evaluate_sequence`.
+Shapes: ``obs [B, N, NUM_CHANNELS, m, m]`` (float32, bfloat16 or uint8; cast to float32 inside),
+``reset, agent_mask [B, N]`` bool (``reset[b, i]``: agent i's LSTM carry is zeroed before this
+step, a new episode), ``order [B, N]`` int32 permutation (position -> agent), ``actions [B, N]``
+int32 in 0..4, ``carry`` the :class:`LSTMCarry` of the previous call. Every per-agent output is
+in **agent-index layout** (``x[b, i]`` is agent i's), whatever the order; padded agents
+(``agent_mask`` False) get NOOP, log-prob 0, entropy 0 and value 0, and change nothing for the
+real agents. For PPO, store the carry that went *into* each rollout and replay it with
+:meth:`SeparModel.evaluate_sequence`.
 """
 
 from __future__ import annotations
@@ -53,8 +51,7 @@ from separ_jax.model.types import (
 
 @functools.partial(jax.jit, static_argnums=(0, 2))
 def _init(model: "SeparModel", key: jax.Array, num_agents: int) -> dict:
-    # Jitted because eager flax init dispatches (and compiles) every orthogonal QR on its own:
-    # ~4x slower than one compiled program.
+    # Jitted: eager flax init dispatches (and compiles) every orthogonal QR on its own.
     cfg = model.config
     obs = jnp.zeros((1, num_agents, cfg.obs_channels, cfg.fov, cfg.fov), jnp.float32)
     mask = jnp.ones((1, num_agents), bool)
@@ -92,7 +89,7 @@ class SeparModel:
         """One step of the feature extractor.
 
         Args:
-          obs: ``[B, N, 13, m, m]``; carry: ``[B, N, L]``; reset: ``[B, N]`` bool.
+          obs: ``[B, N, NUM_CHANNELS, m, m]``; carry: ``[B, N, L]``; reset: ``[B, N]`` bool.
         Returns:
           :class:`FeatureOutput` with ``z [B, N, L]`` and the new carry.
         """
@@ -105,14 +102,14 @@ class SeparModel:
         """The feature extractor over a trajectory, as a ``lax.scan`` over time.
 
         Args:
-          obs: ``[T, B, N, 13, m, m]``; carry: ``[B, N, L]`` carry before step 0;
+          obs: ``[T, B, N, NUM_CHANNELS, m, m]``; carry: ``[B, N, L]`` carry before step 0;
           reset: ``[T, B, N]`` bool (True at the first step of an episode).
         Returns:
           :class:`FeatureOutput` with ``z [T, B, N, L]`` and the carry after step T-1.
         """
         # The CNN does not depend on the carry: run it once over all T steps (one big batched
-        # conv, also in the backward pass) and scan only the LSTM. Per-step convs inside the
-        # scan are several times slower on CPU, mostly in the gradient.
+        # conv, also in the backward pass) and scan only the LSTM: per-step convs inside the
+        # scan are much slower on CPU, mostly in the gradient.
         embed = lambda p, o: self.network.apply(p, o, method=SeparNetwork.embed)
         if self.config.remat:  # keep only the observations for the backward pass
             embed = jax.checkpoint(embed)
@@ -129,7 +126,7 @@ class SeparModel:
     # ---------------------------------------------------------------------------- encoder
     def encode(self, params, obs: jax.Array, carry: LSTMCarry, reset: jax.Array,
                agent_mask: jax.Array | None = None) -> EncodeOutput:
-        """Feature extractor + MAT encoder: ``obs [B, N, 13, m, m]`` -> ô ``[B, N, d]``,
+        """Feature extractor + MAT encoder: ``obs [B, N, NUM_CHANNELS, m, m]`` -> ô ``[B, N, d]``,
         values ``[B, N]`` and the new carry (use for bootstrap values)."""
         agent_mask = self._mask(agent_mask, obs)
         f = self.features(params, obs, carry, reset)
@@ -145,7 +142,7 @@ class SeparModel:
         config's ``decoding``: cached scan or Jacobi passes, the same actions).
 
         Args:
-          obs: ``[B, N, 13, m, m]``. carry: :class:`LSTMCarry` ``[B, N, L]``.
+          obs: ``[B, N, NUM_CHANNELS, m, m]``. carry: :class:`LSTMCarry` ``[B, N, L]``.
           reset: ``[B, N]`` bool. agent_mask: ``[B, N]`` bool (None = all real).
           order: ``[B, N]`` int32 permutation (None = index order).
           key: PRNG key (required unless ``greedy``). greedy: static Python bool.
@@ -188,7 +185,7 @@ class SeparModel:
         """:meth:`evaluate` over a trajectory, replaying the LSTM from the stored start carry.
 
         Args:
-          obs: ``[T, B, N, 13, m, m]``; carry: ``[B, N, L]`` carry before step 0;
+          obs: ``[T, B, N, NUM_CHANNELS, m, m]``; carry: ``[B, N, L]`` carry before step 0;
           reset: ``[T, B, N]``; agent_mask: ``[T, B, N]``, ``[B, N]`` or None;
           order: ``[T, B, N]`` or None; actions: ``[T, B, N]``;
           geometry: positions ``[T, B, N, 2]`` and the map ``[H, W]`` or ``[B, H, W]``

@@ -2,13 +2,10 @@
 
 :func:`masked_attention` serves every all-positions pass (encoder, teacher-forced decoder);
 :func:`cached_attention` is the same computation for one query position against a key/value
-cache (autoregressive decoding). Both use the same mask formula, the same scaling and the same
-softmax, so their log-probs agree to float rounding (~1e-7).
-
-Masked scores are replaced (``where``, not added) by a large negative finite number: a masked key
-gets weight exactly 0, and a query with *no* valid key (a padded agent at the head of the order)
-gets a finite uniform average instead of NaN. Such rows only belong to padded agents, whose
-outputs are discarded.
+cache (autoregressive decoding); both use the same mask, scaling and softmax, so their log-probs
+agree to float rounding. Masked scores are replaced (``where``, not added) by a large negative
+finite number: a masked key gets weight exactly 0, and a query with *no* valid key (only a
+padded agent's) gets a finite uniform average instead of NaN.
 """
 
 from __future__ import annotations
@@ -46,8 +43,8 @@ def cache_groups(batch: int, n_heads: int, head_dim: int) -> int:
     """Leading size of a decoder cache: ``B*H``, or ``2`` when ``B*H == 1`` and ``dh`` is even.
 
     With a single (batch, head) group XLA:CPU rewrites the cache dots as slow elementwise loop
-    fusions (measured ~2.5x slower at N=512); splitting the head's width into two halves keeps
-    them real batched dots. The math is the same: scores are the sum of the halves' scores.
+    fusions; splitting the head's width into two halves keeps them batched dots (scores are the
+    sum of the halves' scores).
     """
     g = batch * n_heads
     return 2 if g == 1 and head_dim % 2 == 0 else g
@@ -58,12 +55,10 @@ def cached_attention(q: jax.Array, k_new: jax.Array, v_new: jax.Array, k_cache: 
                      ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """One query position against a key/value cache: write slot ``pos``, then attend.
 
-    Equal (to rounding) to row ``pos`` of :func:`masked_attention`. Layout and op order are chosen
-    for XLA: the caches are ``[G, N, dh*B*H/G]`` with ``G = cache_groups(B, H, dh)`` (one merged
-    batch axis, the layout its batched dot reads without a reshape), and the new entry is written
-    *before* the cache is read, so the read depends on the write. Both together let XLA update the
-    loop-carried cache in place; a ``[B, N, H, dh]`` cache, or reading before writing, makes
-    XLA:CPU copy the whole cache on every step (measured ~2x slower at N=512).
+    Equal (to rounding) to row ``pos`` of :func:`masked_attention`. The caches are
+    ``[G, N, dh*B*H/G]`` with ``G = cache_groups(B, H, dh)`` (the layout the batched dot reads
+    without a reshape), and the new entry is written *before* the cache is read: together they
+    let XLA update the loop-carried cache in place (otherwise XLA:CPU copies it every step).
 
     Args:
       q, k_new, v_new: ``[B, H, dh]`` query, key and value of position ``pos``.

@@ -1,24 +1,14 @@
 """Size configuration of the SePar network: one frozen dataclass and its named presets.
 
-The paper (§"Network Structure") fixes the *shape* of the network but no widths, so the presets
-write our choices down:
+::
 
-``paper``
-    Feature extractor: the paper's description (two VGG blocks of three 3×3 convs + max-pool, one
-    more conv, two fully-connected layers, an LSTM) is the PRIMAL/SCRIMP extractor, so we take
-    that lineage's widths: 128 and 256 conv channels, 512-wide x0 / FC / LSTM. Transformer: SePar
-    is built on MAT, whose public code defaults to ``n_embd=64, n_head=1, n_block=1``; we keep
-    those (one encoder block, one decoder block, one head of width 64). Policy head gain 0.01 as in
-    MAT.
-``small``
-    A CPU-demo size (the default ``separ train`` must learn within minutes on a laptop):
-    16/32 conv channels, 64-wide extractor, a 64-wide, 2-head, 1+1-block transformer.
-``tiny``
-    For tests and smoke runs: 8/16 channels, 32-wide everything, 2 heads, 1+1 blocks.
+    cfg = make_config("small", fov=7, shield=True)   # a preset with field overrides
+    cfg = cfg.replace(bind=True)                     # validated copy
 
-All three accept any odd field of view ``fov >= 5`` (two floor-mode 2×2 max-pools must leave at
-least one cell; the last conv then covers the whole remaining ``fov//4`` square, so x0 is a vector
-whatever ``fov`` is).
+The paper fixes the network's *shape* but no widths; :data:`PRESETS` write our choices down.
+Every preset accepts any odd field of view ``fov >= 5`` (two floor-mode 2×2 max-pools must
+leave at least one cell; the last conv covers the remaining ``fov//4`` square, so x0 is a vector
+whatever ``fov`` is). Bad values raise :class:`env.errors.InputError` naming the field.
 """
 
 from __future__ import annotations
@@ -27,9 +17,10 @@ import dataclasses
 from typing import Any
 
 from env.errors import InputError
+from env.observation import NUM_CHANNELS
 
-OBS_CHANNELS = 13
-"""Observation planes per agent (SPEC §3.6)."""
+OBS_CHANNELS = NUM_CHANNELS
+"""Observation planes per agent: :data:`env.observation.NUM_CHANNELS` (SPEC §3.6)."""
 
 # The env owns the action encoding (0 NOOP, 1 LEFT, 2 RIGHT, 3 UP, 4 DOWN); padded agents get NOOP.
 from env.types import NOOP, NUM_ACTIONS  # noqa: E402
@@ -41,7 +32,7 @@ class ModelConfig:
 
     Attributes:
       fov: side ``m`` of the square observation window (odd, >= 5).
-      obs_channels: observation planes per agent (13 in SPEC §3.6).
+      obs_channels: observation planes per agent (``NUM_CHANNELS``, SPEC §3.6).
       num_actions: size of the discrete action space (5).
       conv_channels: output channels of the two VGG blocks (each: three 3×3 convs + 2×2 pool).
       feature_dim: width of x0 (output channels of the last conv) and of the two FC layers (x1).
@@ -52,28 +43,23 @@ class ModelConfig:
       n_decoder_blocks: (causal self-attention + cross-attention) blocks in the MAT decoder.
       policy_head_gain: orthogonal-init gain of the last policy layer (small: near-uniform start).
       decode_unroll: ``lax.scan`` unroll factor of the autoregressive decoder (speed knob only).
-      decoding: how acting finds the autoregressive joint action (speed knob only: the same
-        actions either way): ``scan`` — one cached decoder step per agent
-        (:func:`~separ_jax.model.decoding.decode_cached`); ``jacobi`` — fixed-point iteration of
-        whole teacher-forced passes (:func:`~separ_jax.model.decoding.decode_jacobi`), a few
-        parallel passes instead of N dependent steps.
-      observation: which observation planes the feature extractor reads: ``full`` (all 13 of
-        SPEC §3.6) or ``follower`` (:data:`FOLLOWER_PLANES`: obstacles, the other agents and the
-        agent's own shortest path — Follower's observation, for the paper's SePar-Follower
-        ablation). The model still takes ``[..., 13, m, m]`` observations; ``follower`` drops
-        the other planes before the first convolution, whose kernel then has 3 input channels.
+      decoding: how acting finds the joint action (speed knob only, the same actions):
+        ``scan`` (:func:`~separ_jax.model.decoding.decode_cached`) or ``jacobi``
+        (:func:`~separ_jax.model.decoding.decode_jacobi`).
+      observation: which observation planes the feature extractor reads: ``full`` (all
+        ``obs_channels``) or ``follower`` (:data:`FOLLOWER_PLANES`, for the paper's
+        SePar-Follower ablation). The model still takes ``[..., NUM_CHANNELS, m, m]``
+        observations; ``follower`` drops the other planes before the first convolution, whose
+        kernel then has 3 input channels.
       jacobi_max_passes: the most teacher-forced passes Jacobi decoding runs before it hands an
         unsettled joint action to the cached scan (same answer; bounds the worst case).
-      bind: bound predecessor tokens (SPEC §5, :mod:`separ_jax.model.geometry`): a decided
-        agent's token also carries a projection of its ô, and the deciding agent sees its
-        predecessors' claimed cells and actions in a window around it. Needs the agents' grid
-        positions. False = the plain MAT decoder of the paper.
-      bind_window: radius w of that window (``(2w+1)^2`` cells).
-      shield: the decoding shield (SPEC §5): moves into obstacles, into cells claimed by
-        predecessors and swaps with predecessors are masked in decoding and in the
-        teacher-forced pass alike. Needs the agents' grid positions.
-      remat: rematerialise the CNN of the feature extractor in the backward pass of
-        :meth:`SeparModel.features_sequence` (``jax.checkpoint``): identical values and
+      bind: bound predecessor tokens (SPEC §5, :mod:`separ_jax.model.geometry`; needs the
+        agents' grid positions). False = the paper's plain MAT decoder.
+      bind_window: radius w of the bound tokens' window (``(2w+1)^2`` cells).
+      shield: the decoding shield (SPEC §5, :mod:`separ_jax.model.geometry`), in decoding and
+        in the teacher-forced pass alike (needs the agents' grid positions).
+      remat: rematerialise the CNN in the backward pass of
+        :meth:`SeparModel.features_sequence` (``jax.checkpoint``): the same values and
         gradients, less memory, one more CNN forward per gradient.
     """
 
@@ -134,10 +120,9 @@ OBSERVATIONS = ("full", "follower")
 """Values of :attr:`ModelConfig.observation`."""
 
 FOLLOWER_PLANES = (0, 3, 6)
-"""Follower's observation within SPEC §3.6's planes: obstacles (0), the other agents' positions
-(3) and the agent's own shortest path (6, the next ``m // 2`` cells towards its goal). Follower
-(Skrynnik et al., 2024) draws its planner's path into the obstacle plane of a 2-plane input and
-plans with congestion-aware A*; here the path is the shared shortest path
+"""Follower's observation (Skrynnik et al., 2024) within SPEC §3.6's planes: obstacles (0), the
+other agents' positions (3) and the agent's own shortest path (6). Follower draws its
+congestion-aware A* path into the obstacle plane; here it is the shared shortest path
 (:func:`env.paths.predict_paths`) on a plane of its own."""
 
 
@@ -186,6 +171,12 @@ PRESETS: dict[str, ModelConfig] = {
                          n_heads=2),
     "paper": ModelConfig(),
 }
+"""Named configs. ``paper``: the paper's extractor (two VGG blocks of three 3×3 convs + max-pool,
+one more conv, two FC layers, an LSTM) is PRIMAL/SCRIMP's, so it takes that lineage's widths
+(128/256 conv channels, 512-wide x0 / FC / LSTM); the transformer keeps MAT's public defaults
+(``n_embd=64, n_head=1, n_block=1``) and MAT's policy head gain 0.01. ``small``: a CPU-demo
+size (the default ``separ train`` must learn within minutes on a laptop): 16/32 channels,
+64-wide, 2 heads. ``tiny``: tests and smoke runs, 8/16 channels, 32-wide, 2 heads."""
 
 
 def make_config(base: ModelConfig | str = "paper", **overrides: Any) -> ModelConfig:

@@ -1,35 +1,11 @@
 """MAT decoder: the autoregressive policy over agents in decoding order.
 
-Inputs are in *position* layout (position k = the k-th agent of the decoding order):
-
-* token k is the embedding of the action chosen at the previous (real) position, a start token
-  for the first: ``Dense(A+1 -> d, bias=False) -> GELU -> LayerNorm`` on a one-hot over
-  ``{start, a_0..a_4}`` (id 0 = start, id a+1 = action a). Because the embedding depends on the id
-  alone, it is evaluated once for the A+1 ids (:meth:`Decoder.token_table`) and looked up.
-* each block is MAT's ``DecodeBlock``::
-
-      x = LN1(x + SelfAttn_causal(x))                 # what the predecessors did
-      x = LN2(ô_k + Attn(q = ô_k, k = v = x, causal))  # MAT's attn2: ô as the query
-      x = LN3(x + MLP(x))
-
-  Following MAT (and Mava), the second attention takes its *query* from the refined observation of
-  the agent being decided and its keys/values from the causal action stream. This is what tells
-  position k *which* agent it decides for: the decoder has no positional encoding, and a query
-  taken from the action stream alone would be the same for every agent with the same predecessor
-  actions. Both attentions are therefore causal, and both get a key/value cache.
-* head ``Dense -> GELU -> LN -> Dense(A)`` with a small orthogonal gain gives the logits.
-
-With ``config.bind`` (bound predecessor tokens, :mod:`separ_jax.model.geometry`) two inputs are
-added, and the plain MAT path above is unchanged otherwise:
-
-* the token of position k also carries *who* took the previous action:
-  ``LN(GELU(Dense(onehot) + Dense_id(ô_j)))`` with j the previous real position (ô 0 for the
-  start token), so the token table becomes a table of pre-activations;
-* before the head, ``x += MLP(window features)``: the cells around the deciding agent that its
-  predecessors claimed and the actions of the predecessors standing there.
-
-:meth:`Decoder.parallel` runs all positions at once under the causal mask (training,
-teacher forcing); :meth:`Decoder.step` runs one position against the caches (acting).
+Inputs are in *position* layout (position k = the k-th agent of the decoding order). Token k
+embeds the action chosen at the previous real position (a start token first,
+:meth:`Decoder.token_table`); :class:`DecodeBlock` s refine it against ô of the agent being
+decided; a head ``Dense -> GELU -> LN -> Dense(A)`` with a small orthogonal gain gives the
+logits. :meth:`Decoder.parallel` runs all positions at once under the causal mask (training,
+teacher forcing); :meth:`Decoder.step` runs one position against key/value caches (acting).
 """
 
 from __future__ import annotations
@@ -71,7 +47,16 @@ def init_cache(config: ModelConfig, batch: int, n: int) -> tuple[BlockCache, ...
 
 
 class DecodeBlock(nn.Module):
-    """One MAT decoder block, callable in parallel or one position at a time."""
+    """One MAT decoder block (MAT's ``DecodeBlock``), in parallel or one position at a time::
+
+        x = LN1(x + SelfAttn_causal(x))                 # what the predecessors did
+        x = LN2(ô_k + Attn(q = ô_k, k = v = x, causal))  # MAT's attn2: ô as the query
+        x = LN3(x + MLP(x))
+
+    As in MAT (and Mava) attn2 takes its *query* from ô of the agent being decided: the decoder
+    has no positional encoding, so this is what tells position k *which* agent it decides for.
+    Both attentions are causal and both have a key/value cache.
+    """
 
     config: ModelConfig
 
@@ -123,7 +108,14 @@ class DecodeBlock(nn.Module):
 
 
 class Decoder(nn.Module):
-    """Token table, decoder blocks and policy head (see the module docstring)."""
+    """Token table, decoder blocks and policy head.
+
+    With ``config.bind`` (bound predecessor tokens, :mod:`separ_jax.model.geometry`) the token
+    of position k also carries *who* took the previous action,
+    ``LN(GELU(Dense(onehot) + Dense_id(ô_j)))`` with j the previous real position (ô 0 for the
+    start token), and before the head ``x += MLP(window features)``: the cells around the
+    deciding agent that its predecessors claimed and their actions. Otherwise plain MAT.
+    """
 
     config: ModelConfig
 
@@ -139,7 +131,8 @@ class Decoder(nn.Module):
 
     def token_table(self) -> jax.Array:
         """``[A+1, d]`` per token id (0 = start, a+1 = previous action a): the block-0 input
-        (plain MAT), or its pre-activation before the identity term is added (``bind``)."""
+        ``LN(GELU(Dense(onehot)))`` (plain MAT; it depends on the id alone, so it is evaluated
+        once and looked up), or its pre-activation ``Dense(onehot)`` (``bind``)."""
         onehot = jnp.eye(self.config.num_actions + 1, dtype=jnp.float32)
         if self.config.bind:
             return self.action_embed(onehot)

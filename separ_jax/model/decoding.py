@@ -2,34 +2,18 @@
 baseline, all over a given decoding order.
 
 Inputs and outputs are in agent layout; inside, everything is permuted to position layout with
-``order`` (``order[b, k]`` = agent decided k-th) and results are permuted back.
+``order`` (``order[b, k]`` = agent decided k-th). Padded agent slots (``agent_mask`` False) are
+*skipped*, so real agents get exactly what the unpadded batch gives them: a padded slot is
+never an attention key, the token of a position is the action of the previous **real**
+position, sampling noise is indexed by real rank (:func:`sampling_noise`), and a padded slot's
+action is NOOP with log-prob, entropy and logits 0. Sampling is Gumbel-max
+(``argmax(logits + Gumbel noise)``, an exact categorical sample, noise drawn before the scan);
+greedy is ``argmax``.
 
-Padding. Agent slots with ``agent_mask = False`` are *skipped*, so a padded batch gives real
-agents exactly what the unpadded batch gives them:
-  * they are never a key of any attention (encoder or decoder);
-  * the token of a position is the action of the previous **real** position (start token if
-    none), so a padded slot in the middle of the order does not insert a fake "NOOP" predecessor;
-  * sampling noise is indexed by the real agents' rank in the order (the k-th real agent uses
-    ``fold_in(key, k)``), not by the raw position, so inserting padded slots does not reshuffle
-    which random number a real agent sees;
-  * their action is NOOP with log-prob 0, entropy 0 and logits 0.
-
-Sampling is Gumbel-max (``argmax(logits + Gumbel noise)``), an exact sample of the categorical;
-drawing all noise before the scan keeps the scan body free of RNG work. Greedy = ``argmax``.
-
-Cost. :func:`decode_cached` runs one ``lax.scan`` step per position; step k projects only the new
-token, appends its keys/values to the per-block caches (self-attention and MAT's attn2, whose
-keys/values are the action stream) and attends over the cache slots ``<= k``; the attn2 queries
-(from ô) and the token table are computed once per joint action. The caches are preallocated to
-``N`` slots, so each step reads ``N`` masked slots: O(N·d) attention per agent, O(N·d²) for the
-projections and MLPs of the whole joint action, never a re-run of the decoder.
-:func:`decode_full_recompute` is the public-MAT/Mava way — re-run the whole parallel decoder over
-all N positions for every agent, O(N²·d² + N³·d) per joint action — kept as the baseline that
-``benchmarks/decode_scaling.py`` measures and the tests prove equal.
-:func:`decode_jacobi` finds the same joint action by iterating whole teacher-forced passes to
-their fixed point (``ModelConfig.decoding = "jacobi"``): O(N^2 d) per pass, a handful of passes
-when started from PIBT's plan, and no chain of N dependent steps — on CPU the whole training
-iteration runs ~1.5x faster for it (benchmarks/RESULTS.md, "Speed and memory, part 4").
+:func:`decode_cached` (one cached scan step per position, O(N·d) attention per agent),
+:func:`decode_jacobi` (fixed-point iteration of whole teacher-forced passes) and
+:func:`decode_full_recompute` (the public MAT/Mava way, O(N²·d² + N³·d) per joint action, the
+baseline of ``benchmarks/decode_scaling.py``) give the same actions.
 """
 
 from __future__ import annotations
@@ -101,7 +85,8 @@ def _shielded(cfg, logits: jax.Array, allowed: jax.Array | None) -> jax.Array:
 
 
 def sampling_noise(key: jax.Array, real_pos: jax.Array, num_actions: int) -> jax.Array:
-    """Gumbel noise ``[B, N, A]`` in position layout, indexed by real rank (see module doc)."""
+    """Gumbel noise ``[B, N, A]`` in position layout, indexed by real rank: the k-th real agent
+    uses ``fold_in(key, k)``, so inserting padded slots does not change a real agent's noise."""
     b, n = real_pos.shape
     rank = jnp.maximum(jnp.cumsum(real_pos, axis=1, dtype=jnp.int32) - 1, 0)  # [B, N]
     by_rank = jax.vmap(
@@ -151,6 +136,11 @@ def decode_cached(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
                   order: jax.Array, key: jax.Array | None, greedy: bool,
                   geometry: Geometry | None = None) -> DecodeOutput:
     """Autoregressive decoding with key/value caches, one ``lax.scan`` step per position.
+
+    Step k projects only the new token, appends its keys/values to the per-block caches
+    (self-attention and attn2) and attends over slots ``<= k`` of the ``N`` preallocated ones;
+    the attn2 queries and the token table are computed once per joint action: O(N·d) attention
+    per agent, O(N·d²) projections and MLPs per joint action.
 
     Args:
       network: the :class:`SeparNetwork` whose ``params`` these are.
@@ -214,16 +204,11 @@ def decode_jacobi(network: SeparNetwork, params, obs_rep: jax.Array, agent_mask:
     :func:`decode_cached`. This triangular system has exactly one solution — the sequential
     decoding — so iterating ``a <- choose(teacher_logits(a))`` from any guess reaches it (after
     pass t the first t positions are final), and a pass that changes nothing proves the fixed
-    point. Each pass is one parallel decoder run over all positions with no sequential
-    dependency, so when predecessors rarely change a decision — a ``guess`` close to the answer
-    such as PIBT's plan — a few passes replace N dependent scan steps (2-4 at 128 agents for a
-    trained policy, benchmarks/RESULTS.md "Speed and memory, part 4").
-
-    The passes are capped at ``config.jacobi_max_passes``: a joint action still unsettled then
-    is decoded by :func:`decode_cached` instead (the same answer), so the cost is never more
-    than that many passes plus one scan — O(N) attention work per agent, as the cached scan.
-    The result equals :func:`decode_cached`'s to float rounding of the logits (an argmax could
-    only differ on an exact tie; tests check equal actions).
+    point. Each pass is one parallel O(N² d) decoder run with no sequential dependency, so with
+    a ``guess`` close to the answer (such as PIBT's plan) a few passes replace N dependent scan
+    steps. After ``config.jacobi_max_passes`` passes an unsettled joint action is decoded by
+    :func:`decode_cached` instead (the same answer). The result equals :func:`decode_cached`'s
+    to float rounding of the logits (an argmax could only differ on an exact tie).
 
     Args:
       network, params, obs_rep, agent_mask, order, key, greedy, geometry: as for

@@ -2,18 +2,17 @@
 
 Per agent, independently (weights shared by all agents)::
 
-    o [13, m, m] -> VGG block (3× conv3x3+ReLU, maxpool 2x2) -> VGG block (same)
+    o [C, m, m] -> VGG block (3× conv3x3+ReLU, maxpool 2x2) -> VGG block (same)
                  -> conv (kernel = remaining side, VALID) + ReLU            -> x0 [F]
     x1 = FC(F) -> ReLU -> FC(F)                                            -> x1 [F]
     u  = ReLU(x0 + x1)              (the paper's "x0 and x1 are summed"; PRIMAL2's residual)
     (h_t, c_t) = LSTM(u, (h_{t-1}, c_{t-1}))                               -> z_t = h_t [L]
 
-The last conv's kernel equals the side left after the two floor-mode pools (``fov // 4``), so it
-reads the whole remaining window and x0 is a vector for every odd ``fov >= 5``.
-
-The CNN part (:meth:`FeatureExtractor.embed`) has no state, so a trajectory's ``[T, B, N]``
-observations can go through it as one batch; only the LSTM (:meth:`FeatureExtractor.recur`)
-must run step by step.
+``C = NUM_CHANNELS`` planes (3 with ``observation="follower"``). The last conv's kernel is the side
+left after the two floor-mode pools (``fov // 4``), so x0 is a vector for every odd ``fov >= 5``.
+The CNN part (:meth:`FeatureExtractor.embed`) is stateless, so a trajectory's ``[T, B, N]``
+observations go through it as one batch; only the LSTM (:meth:`FeatureExtractor.recur`) runs
+step by step.
 """
 
 from __future__ import annotations
@@ -51,11 +50,13 @@ class FeatureExtractor(nn.Module):
         """The stateless CNN + FC part.
 
         Args:
-          obs: ``[..., 13, m, m]`` observations, any float or integer dtype (cast to float32
+          obs: ``[..., NUM_CHANNELS, m, m]`` observations, any float or integer dtype (cast to float32
             as-is: no rescaling, so a uint8 observation must already hold the plane values);
             with ``config.observation = "follower"`` only planes 0, 3 and 6 are read.
         Returns:
           ``[..., F]`` float32 LSTM input ``ReLU(x0 + x1)``.
+        Raises:
+          ValueError: ``obs.shape[-3:]`` is not ``(obs_channels, fov, fov)``.
         """
         cfg = self.config
         expect = (cfg.obs_channels, cfg.fov, cfg.fov)
@@ -95,5 +96,5 @@ class FeatureExtractor(nn.Module):
 
     def __call__(self, obs: jax.Array, carry: LSTMCarry, reset: jax.Array
                  ) -> tuple[LSTMCarry, jax.Array]:
-        """One step: ``obs [..., 13, m, m]`` -> ``(new_carry, z [..., L])`` (see :meth:`recur`)."""
+        """One step: ``obs [..., NUM_CHANNELS, m, m]`` -> ``(new_carry, z [..., L])`` (see :meth:`recur`)."""
         return self.recur(carry, self.embed(obs), reset)

@@ -1,24 +1,17 @@
 """Parameter counts and analytic FLOPs of the SePar network.
 
 FLOPs are counted per agent per environment step, analytically from the config:
-  * only multiply-accumulates of convolutions, dense layers and attention matmuls count, at
-    2 FLOPs each (the usual convention); biases, activations, LayerNorm, softmax, pooling, the
-    LSTM gates' elementwise math and sampling are left out (each is O(width), well under 1% of a
-    layer's matmul);
-  * a 3×3 'SAME' conv on an s×s map costs ``2·s²·9·C_in·C_out`` — the full window at every
-    output cell, zero-padding taps included, as dense conv kernels execute them (XLA's
-    ``cost_analysis`` skips those taps, so it reports ~15-30% less at fov 5-11); the last conv's
-    kernel covers the whole ``fov//4`` square and produces one cell;
-  * attention terms depend on the number of agents N: a query over K keys costs ``2·K·d``
-    (scores) + ``2·K·d`` (weighted values). The encoder's queries read all N agents; a decoder
-    query at position k reads k+1 positions, so the *model* count uses the average (N+1)/2;
-  * the decoder's token embedding is a lookup of a precomputed ``[A+1, d]`` table (0 FLOPs per
-    agent; the table itself costs ``2·(A+1)·d`` per joint action and is ignored).
 
-:func:`flops_per_agent_step` also gives the decoder's *executed* cost of the two decoding
-implementations: the cached scan attends over all N preallocated cache slots (masked), i.e.
-N keys instead of (N+1)/2; the full-recompute baseline runs the whole N-position decoder for
-each of the N agents, i.e. N times the per-joint-action decoder cost per agent.
+* only multiply-accumulates of convolutions, dense layers and attention matmuls count, at
+  2 FLOPs each; biases, activations, LayerNorm, softmax, pooling, the LSTM gates' elementwise
+  math and sampling are left out (each O(width));
+* a 3×3 'SAME' conv on an s×s map costs ``2·s²·9·C_in·C_out``: the full window at every output
+  cell, zero-padding taps included, as dense conv kernels execute them (XLA's
+  ``cost_analysis`` skips those taps); the last conv covers the ``fov//4`` square, one cell out;
+* a query over K keys costs ``2·K·d`` (scores) + ``2·K·d`` (weighted values). Encoder queries
+  read all N agents; a decoder query at position k reads k+1, so the *model* count uses the
+  average (N+1)/2;
+* the decoder's token embedding is a lookup of a precomputed ``[A+1, d]`` table (0 per agent).
 """
 
 from __future__ import annotations
@@ -86,7 +79,13 @@ def _decoder(cfg: ModelConfig, keys: float) -> float:
 
 
 def flops_per_agent_step(cfg: ModelConfig, num_agents: int) -> FlopsBreakdown:
-    """Analytic FLOPs per agent-step for ``num_agents`` agents (see the module docstring)."""
+    """Analytic FLOPs per agent-step for ``num_agents`` agents (see the module docstring).
+
+    Besides the model counts it gives the decoder's *executed* cost of the two decoding
+    implementations: the cached scan attends over all N preallocated (masked) cache slots, N
+    keys instead of (N+1)/2; the full-recompute baseline runs the N-position decoder for each
+    of the N agents, N times the per-joint-action decoder cost per agent.
+    """
     return FlopsBreakdown(
         num_agents=num_agents,
         features=feature_flops(cfg),

@@ -1,34 +1,24 @@
-"""Where the agents stand and where their predecessors go: the grid side of decoding (SPEC §5,
-"Beyond MAT").
+"""Where the agents stand and where their predecessors go: the grid side of decoding (SPEC §5).
 
-Two optional features of the decoder read the agents' grid positions:
+Two optional decoder features read the agents' grid positions:
 
-* **bound predecessor tokens** (``ModelConfig.bind``): besides its action embedding, the token of
-  a decided agent j carries a projection of its ô_j (who it is), and the deciding agent k sees,
-  in a ``(2w+1) x (2w+1)`` window around its own cell (``w = ModelConfig.bind_window``), every
-  cell a predecessor claimed as its next cell and the action of every predecessor standing
-  there — the displacement of each nearby predecessor's position and intended next cell
-  relative to k, as features (:func:`window_features`);
-* **the decoding shield** (``ModelConfig.shield``): an action mask that forbids moves into
+* **bound predecessor tokens** (``ModelConfig.bind``): the token of a decided agent j also
+  carries a projection of ô_j, and the deciding agent k sees, in a ``(2w+1) x (2w+1)`` window
+  around its cell (``w = ModelConfig.bind_window``), every cell a predecessor claimed as its
+  next cell and the action of every predecessor standing there (:func:`window_features`);
+* **the decoding shield** (``ModelConfig.shield``): an action mask forbidding moves into
   obstacles or off the map, into a cell a predecessor claimed, and swaps with a predecessor;
-  an agent whose own cell a predecessor claimed may not stay while it has a free move (if it
-  has none it stays, and the environment counts the blocked move). One step of PIBT's priority
-  inheritance is looked ahead as well: a move into the cell of an agent that has not decided
-  yet is masked when that agent would have nowhere to go (each of its neighbours an obstacle,
-  off the map, already claimed, or the mover's own cell). Pushes that still end with no escape
-  (the pushed agent's way out is claimed after the push) are left to the environment, which
-  blocks and counts them. A PIBT joint action always passes the mask, in any order.
+  an agent whose cell a predecessor claimed may not stay while it has a free move. One step of
+  PIBT's priority inheritance is looked ahead: a move into the cell of an undecided agent is
+  masked when that agent would have nowhere to go (every neighbour an obstacle, off the map,
+  claimed, or the mover's cell). Pushes that still end with no escape are left to the
+  environment, which blocks and counts them. A PIBT joint action passes the mask in any order.
 
-Both are computed two ways that give the same bits: all positions at once from a given joint
-action (:func:`parallel_claims`, the teacher-forced pass) and one position at a time from a
-carry of the decisions so far (:class:`StepClaims`, autoregressive decoding). "Predecessor" is
-decided by the decoding position: in the parallel form a claim of position j is visible to k
-iff j < k (a scatter-min of positions per cell), in the step form iff it was written before.
-Everything is in *position layout* (index k = the k-th agent of the decoding order) and every
-padded position (``real_pos`` False) neither claims nor occupies a cell.
-
-Grid work is O(N * window) gathers per joint action plus two ``[B, H*W]`` scatters, never
-O(N^2): the same cost at 8 and at 512 agents per agent.
+Both come in two forms with the same bits: all positions at once from a given joint action
+(:func:`parallel_claims`, teacher forcing; position j's claim is visible to k iff j < k) and one
+position at a time from the decisions so far (:class:`StepClaims`, decoding). Everything is in
+*position layout*; a padded position neither claims nor occupies a cell. The grid work is
+O(N * window) gathers plus two ``[B, H*W]`` scatters per joint action, never O(N^2).
 """
 
 from __future__ import annotations

@@ -2,8 +2,9 @@
 
 MAT initialises every linear layer orthogonally with zero bias; a layer followed by a (G/Re)LU
 gets gain sqrt(2) (PyTorch's ``calculate_gain('relu')``), every other layer — attention
-projections, residual MLP outputs, heads — gain 0.01. We copy that: it makes a fresh network's
-residual branches nearly silent and its policy nearly uniform.
+projections, residual MLP outputs, heads — gain 0.01 (a fresh network's residual branches are
+nearly silent and its policy nearly uniform). :class:`Conv` is a drop-in ``nn.Conv`` computed
+by :func:`conv2d`, the convolution that is fast on the default backend.
 """
 
 from __future__ import annotations
@@ -105,9 +106,9 @@ def banded_conv2d(x: jax.Array, kernel: jax.Array, padding: str,
     a banded matrix built from the kernel (the kernel's taps placed on the diagonals; a
     row-Toeplitz matrix). Done over the whole row (``block_width`` None or >= ``W_out``) that is
     ``[B * H_out, k * W_p * C_in] @ [k * W_p * C_in, W_out * C_out]``: ``W_p / k`` times the
-    convolution's multiply-adds (4.3x for the tiny network's 11x11 maps), but at matmul speed,
-    where XLA:CPU's convolution over 8 channels keeps the vector units idle; its gradient is two
-    more matmuls plus a sum over the band (autodiff, no slow in-loop convolution gradient).
+    convolution's multiply-adds, but at matmul speed, where XLA:CPU's convolution over few
+    channels keeps the vector units idle; its gradient is two more matmuls plus a sum over the
+    band (autodiff, no slow in-loop convolution gradient).
 
     With ``block_width = b`` the output columns are cut into blocks of ``b`` (the last one
     padded), each reading its ``b + k - 1`` input columns, and all blocks share one smaller band
@@ -149,12 +150,11 @@ def xla_conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
     Args/returns as :func:`conv2d`.
 
     Why a custom VJP: XLA:CPU runs a convolution's *weight gradient* (a convolution that
-    contracts over the batch) inside a ``lax.scan``/``while`` body 10-30x slower than the
-    forward convolution (measured on the tiny feature extractor: 3.8 s vs 0.07 s per 1024
-    observations), and training runs its updates inside scans. Here the forward pass is XLA's
-    own convolution; the backward pass is ``dx`` = a forward convolution of the cotangent with
-    the flipped kernel and ``dkernel`` = ``k*k`` matrix products of shifted views of ``x`` with
-    the cotangent — both straight-line work with no slow path (benchmarks/RESULTS.md, issue 12).
+    contracts over the batch) inside a ``lax.scan``/``while`` body far slower than the forward
+    convolution, and training runs its updates inside scans. Here the forward pass is XLA's own
+    convolution; the backward pass is ``dx`` = a forward convolution of the cotangent with the
+    flipped kernel and ``dkernel`` = ``k*k`` matrix products of shifted views of ``x`` with the
+    cotangent, both straight-line work with no slow path.
     """
     return _conv_forward(x, kernel, padding)
 
@@ -198,9 +198,8 @@ def conv2d(x: jax.Array, kernel: jax.Array, padding: str) -> jax.Array:
       ``[B, H', W', C_out]`` (``H' = H`` for SAME, ``H - k + 1`` for VALID), the same numbers
       as ``nn.Conv`` without bias (to float32 rounding: the sums run in another order).
 
-    On CPU: :func:`banded_conv2d` (one matmul per layer; measured on the demo's update, one PPO
-    minibatch gradient step at 8 agents: 1.6x faster than :func:`xla_conv2d`, benchmarks/RESULTS.md
-    "Speed and memory, part 3"). Elsewhere (GPU/TPU, where the vendor convolutions are fast):
+    On CPU: :func:`banded_conv2d` (one matmul per layer, faster there than
+    :func:`xla_conv2d`); elsewhere (GPU/TPU, where the vendor convolutions are fast):
     :func:`xla_conv2d`. The choice is made when the program is traced.
     """
     if jax.default_backend() == "cpu":

@@ -1,32 +1,18 @@
 """Analytic estimate of the memory one training iteration needs (``separ model-info``).
 
-The estimate counts the arrays that are alive at the peak of an iteration, which is the
-backward pass of one PPO minibatch:
+It counts the arrays alive at the peak of an iteration, the backward pass of one PPO minibatch
+(:func:`training_memory`):
 
-* **rollout buffer** — the whole ``[T, B, N]`` trajectory the update reads: observations
-  (bfloat16, ``13 x m x m`` per agent-step) plus the per-agent fields of a transition (actions,
-  labels, log-probs, values, rewards, positions, order, flags: 16 four-byte words) and the
-  advantages / targets (2 words);
-* **minibatch activations** — what the backward pass of one minibatch of
-  ``T x (B / minibatches) x N`` agent-steps keeps from its forward pass: the float32 input and
-  output of every convolution and pooling of the feature extractor (only the float32 input
-  with ``model.remat``, which recomputes the rest in the backward pass), the FC and LSTM
-  activations, and the transformer's activations — ``per_token_words x d`` per agent-step for
-  the encoder and for each of the two teacher-forced decoder passes (PPO's actions and BC's
-  labels), plus the attention weights, ``heads x N`` per agent-step for each attention of the
-  encoder and the decoder passes (this is the O(N^2) term);
-* **parameters** — parameters, gradients and Adam's two moments (4 copies, float32);
-* **runtime** — the Python process with jax, flax and optax imported and its compiled
-  programs (``RUNTIME_GB``).
+* **rollout buffer**: the ``[T, B, N]`` trajectory: bfloat16 observations
+  (``NUM_CHANNELS x m x m`` per agent-step) plus :data:`TRANSITION_WORDS` per agent-step;
+* **minibatch activations**: what the backward pass of ``T x (B / minibatches) x N``
+  agent-steps keeps (:func:`per_agent_step_words`), with the O(N^2) attention weights;
+* **parameters**: parameters, gradients and Adam's two moments (4 float32 copies);
+* **runtime**: the process with jax, flax, optax and its compiled programs (:data:`RUNTIME_GB`).
 
-The total is ``runtime + MEASURED_SLACK x (buffer + activations) + parameters``: the counted
-bytes times the measured ratio of peak RSS to them (see :data:`MEASURED_SLACK`).
-
-``benchmarks/train_throughput.py`` prints the estimate beside the measured peak RSS of each
-row. The counting ignores XLA's temporary
-buffers of fused ops and allocator fragmentation (which :data:`MEASURED_SLACK` absorbs) and the
-expert stream of ``loss.bc_source = expert | both`` (double the rollout buffer and the
-activations).
+The total is ``runtime + MEASURED_SLACK x (buffer + activations) + parameters``. It ignores the
+expert stream of ``loss.bc_source = expert | both`` (double the buffer and the activations);
+``benchmarks/train_throughput.py`` prints it beside the measured peak RSS.
 """
 
 from __future__ import annotations
@@ -38,19 +24,16 @@ RUNTIME_GB = 1.5
 """Resident memory of the process with its compiled programs, before any batch-sized array."""
 
 MEASURED_SLACK = 2.25
-"""Measured peak RSS / counted bytes of the batch-sized parts (rollout buffer + activations).
-
-Calibrated on ``benchmarks/train_throughput.py`` (tiny, the demo's 8 envs x 32 steps,
-benchmarks/RESULTS.md "Speed and memory, part 4"): peak RSS 1.34 / 2.77 / 6.11 GB at N = 8 / 64
-/ 256 (2 minibatches) and 4.38 GB at N = 512 (``model.remat``, 8 minibatches) against 0.06 /
-0.47 / 2.14 / 1.07 GB counted; the least-squares line is ``RSS = 1.56 GB + 2.24 x counted``,
-rounded here to ``1.5 + 2.25 x``: +26% / -5% / +4% / -10% on those four runs. The factor is
-XLA's temporaries (the update's gathered minibatch copies, the shield's ``[B, N, A, 4]``
-gathers, fused intermediates) and allocator slack that the counting leaves out; read the
-estimate as +-30% (CPU; a GPU's allocator differs)."""
+"""Peak RSS / counted bytes of the batch-sized parts (rollout buffer + activations), fitted with
+:data:`RUNTIME_GB` by least squares to ``benchmarks/train_throughput.py``'s peak RSS (tiny
+model, N from 8 to 512). It absorbs XLA's temporaries (gathered minibatch copies, the shield's
+gathers, fused intermediates) and allocator slack; read the estimate as +-30% (CPU; a GPU's
+allocator differs)."""
 
 TRANSITION_WORDS = 18
-"""Four-byte words per agent-step of a stored transition besides the observation."""
+"""Four-byte words per agent-step of a stored transition besides the observation: 16 per-agent
+fields (actions, labels, log-probs, values, rewards, positions, order, flags) and the
+advantages / targets."""
 
 PER_TOKEN_WORDS = 12
 """float32 activations per agent and model width kept by one transformer pass (LayerNorms,
@@ -72,7 +55,14 @@ def cnn_activation_words(cfg: ModelConfig, remat: bool) -> int:
 
 
 def per_agent_step_words(cfg: ModelConfig, agents: int, remat: bool) -> int:
-    """float32 words of minibatch activations per agent-step (see the module docstring)."""
+    """float32 words of minibatch activations per agent-step with ``agents`` agents.
+
+    The float32 input and output of every convolution and pooling of the feature extractor
+    (only the input with ``remat``, :func:`cnn_activation_words`), the FC and LSTM
+    activations, :data:`PER_TOKEN_WORDS` ``x d`` for the encoder and for each of the two
+    teacher-forced decoder passes (PPO's actions, BC's labels), and the attention weights,
+    ``heads x N`` per attention.
+    """
     f, lstm, d, h = cfg.feature_dim, cfg.lstm_dim, cfg.d_model, cfg.n_heads
     features = cnn_activation_words(cfg, remat) + 4 * f + 10 * lstm
     encoder = PER_TOKEN_WORDS * d * cfg.n_encoder_blocks + 3 * d + h * agents * cfg.n_encoder_blocks

@@ -44,7 +44,7 @@ class SeparNetwork(nn.Module):
         return self.decoder.parallel(tokens, rep, agent_mask, prev_rep, geo), values
 
     def embed(self, obs: jax.Array) -> jax.Array:
-        """CNN part: ``[..., 13, m, m]`` -> ``[..., F]``."""
+        """CNN part: ``[..., NUM_CHANNELS, m, m]`` -> ``[..., F]``."""
         return self.features.embed(obs)
 
     def recur(self, carry: LSTMCarry, u: jax.Array, reset: jax.Array

@@ -1,6 +1,6 @@
 """Trained SePar policies shipped inside the package (SPEC §9), loadable by name.
 
-``separ eval --checkpoint pretrained:NAME`` and :func:`separ_jax.driver.load_policy`
+``separ eval --checkpoint pretrained:NAME`` and :func:`separ_jax.policy_io.load_policy`
 (``"pretrained:NAME"``) read them; :func:`load` is the Python entry point::
 
     from separ_jax import pretrained
@@ -9,7 +9,7 @@
 
 Each policy is two files in this directory:
 
-* ``NAME.msgpack``: a *policy file* (:func:`separ_jax.driver.save_policy`): the network's
+* ``NAME.msgpack``: a *policy file* (:func:`separ_jax.policy_io.save_policy`): the network's
   parameters and the value normaliser's moments only (no optimiser or environment state, so a
   tiny policy is a few hundred KiB), with the training config in its metadata;
 * ``NAME.json``: the model card: how it was trained (``command``, ``config``, ``seed``,
@@ -30,6 +30,6 @@ __all__ = ["DIRECTORY", "NAMES", "PREFIX", "available", "card", "is_pretrained",
 def load(name: str):
     """``(config, params)`` of shipped policy ``name``: the training config
     (:class:`separ_jax.config.TrainConfig`, ``devices = 1``) and the network parameters."""
-    from separ_jax.driver import load_policy
+    from separ_jax.policy_io import load_policy
 
     return load_policy(path(name))

@@ -49,7 +49,7 @@ def parse_eval(text: str) -> dict:
 def stage_facts(run_dir: str) -> dict:
     """Training facts of one run directory: config, iterations, agent-steps, training wall seconds."""
     from separ_jax.config import flatten
-    from separ_jax.driver import load_policy
+    from separ_jax.policy_io import load_policy
     from separ_jax.progress import read_metrics
 
     config, _ = load_policy(run_dir)
@@ -65,14 +65,15 @@ def stage_facts(run_dir: str) -> dict:
 def evaluate(policy_file: str, setting: dict) -> dict:
     """One ``--eval`` of the policy in ``policy_file``: greedy, sampled and PIBT on the same instances."""
     from env.map_specs import load_map
-    from separ_jax.driver import load_policy
-    from separ_jax.evaluate import compare_with_expert
+    from separ_jax.policy_io import load_policy
+    from separ_jax.evaluate import Instances, compare_with_expert
 
     config, params = load_policy(policy_file)
     task = setting["task"] or config.env.task
     t0 = time.perf_counter()
-    r = compare_with_expert(config, params, grid_map=load_map(setting["map"]), agents=setting["agents"],
-                            steps=setting["steps"], episodes=setting["episodes"], seed=0, task=task)
+    r = compare_with_expert(config, params, Instances(grid_map=load_map(setting["map"]), agents=setting["agents"],
+                                                      steps=setting["steps"], episodes=setting["episodes"], seed=0,
+                                                      task=task))
     cmd = (f"separ eval --checkpoint pretrained:NAME --map {setting['map']} --agents {setting['agents']} "
            f"--steps {setting['steps']} --episodes {setting['episodes']} --task {task} --seed 0")
     return {**setting, "task": task, "seed": 0, "command": cmd,
@@ -127,7 +128,7 @@ def ship(name: str, run_dirs: list[str], evals: list[dict], commands: list[str] 
     ``out_dir``; returns the card. ``after``: a shipped policy whose card's stages come first
     (:func:`earlier_stages`)."""
     from separ_jax.checkpoint import atomic_write_text
-    from separ_jax.driver import save_policy
+    from separ_jax.policy_io import save_policy
 
     commands = commands or [f"separ train --out {d}" for d in run_dirs]
     if len(commands) != len(run_dirs):

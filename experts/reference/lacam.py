@@ -1,4 +1,5 @@
-"""A plain Python/numpy LaCAM that pins the behaviour of :mod:`experts.lacam`.
+"""A readable, slow Python/numpy LaCAM: the reference of the jittable :mod:`experts.lacam`, which
+the tests pin the planner to (and, through :class:`_SwapPIBT`, :mod:`experts.pibt_swap`).
 
 Written from the algorithm (Okumura, AAAI 2023, and Kei18/py-lacam's ``LaCAM.solve``) and the
 rules in the docstring of ``experts/lacam.py``, independently of the JAX code: the open list is
@@ -6,7 +7,7 @@ a Python list used as a stack, the explored set a ``dict`` keyed by configuratio
 each high-level node keeps LaCAM's real low-level queue (a ``deque`` of constraint nodes whose
 children are queued when the node is dequeued) where the JAX code decodes the k-th queue entry
 from a counter. The successor generator is the recursive reference PIBT of
-``tests/pibt_reference.py`` with the constrained agents assigned first, as py-lacam's
+:mod:`experts.reference.pibt` with the constrained agents assigned first, as py-lacam's
 ``configuration_generator`` does (a constraint in vertex or swap conflict, or a PIBT root call
 that fails, means "no configuration"). The g + h bound against the horizon and the restarts
 after ``restart_after`` stalled expansions follow the rules in ``LaCAMConfig``'s docstring.
@@ -22,7 +23,7 @@ from collections import deque
 
 import numpy as np
 
-from pibt_reference import _DELTAS, _NOOP, ReferencePIBT
+from experts.reference.pibt import _DELTAS, _NOOP, ReferencePIBT
 
 SOLVED, NO_SOLUTION, BUDGET = 1, 2, 3  # the values of experts.lacam's statuses, repeated on purpose
 _DROPPING = 2

@@ -1,4 +1,5 @@
-"""A plain recursive Python/numpy PIBT that pins the behaviour of :mod:`experts.pibt`.
+"""A readable, slow Python/numpy PIBT: the reference of the jittable :mod:`experts.pibt`, which
+the tests pin the planner to and the benchmarks time it against.
 
 Written from the algorithm (Kei18/pypibt ``funcPIBT``) and the rules in the docstring of
 ``experts/pibt.py``, independently of the JAX code: the recursion is real recursion, the
@@ -10,7 +11,7 @@ order of the agents' final assignments in the recursion: each agent's last write
     actions, commit_order = plan_with_order_reference(params, state, expert_state, tiebreak="rotation")
 
 ``params``/``state``/``expert_state`` may be JAX or numpy containers; everything is converted to
-numpy once. The benchmark ``benchmarks/expert_throughput.py`` times this as the numpy baseline.
+numpy once. ``benchmarks/expert_throughput.py`` times it as the numpy baseline.
 """
 
 from __future__ import annotations
