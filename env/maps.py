@@ -8,7 +8,7 @@ Readers (all raise :class:`env.errors.InputError` naming the file, and the line 
 one):
 
 * MovingAI ``.map`` files (``type octile``/``height``/``width``/``map`` then rows; ``.``, ``G``,
-  ``S`` free; ``@``, ``O``, ``T``, ``W`` blocked) and ``.scen`` scenario files;
+  ``S``, ``E`` free (``E``, ``S``: the League of Robot Runners' emitter and service cells); ``@``, ``O``, ``T``, ``W`` blocked) and ``.scen`` scenario files;
 * POGEMA strings (``.`` free, ``#`` obstacle, and the warehouse markers ``@`` free start-only,
   ``$`` free goal-only, ``!`` free neither), single grids or a ``maps.yaml`` of them;
 * numpy arrays (``bool`` or ``0/1``, True = obstacle).
@@ -31,7 +31,7 @@ from env.errors import InputError
 MAX_SIDE = 4096
 MAX_CELLS = 1 << 22
 
-MOVINGAI_FREE = frozenset(".GS")
+MOVINGAI_FREE = frozenset(".GSE")  # E, S: the League of Robot Runners' emitter and service cells
 MOVINGAI_BLOCKED = frozenset("@OTW")
 POGEMA_FREE = "."
 POGEMA_OBSTACLE = "#"

@@ -261,7 +261,8 @@ DEFAULT_CHUNK = 1024
 
 
 def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = None, params_axis: Optional[int] = None,
-                    emit: Optional[Callable[[StepRecord], Any]] = None, chunk: int = DEFAULT_CHUNK):
+                    emit: Optional[Callable[[StepRecord], Any]] = None, chunk: int = DEFAULT_CHUNK,
+                    marks: tuple[int, ...] = ()):
     """``run(params, env_params, tables, keys [B]) -> (metrics, done_step, emitted)``, streamed in chunks.
 
     One episode (``steps``, default the env's ``max_steps``) on each of the instances named by
@@ -287,6 +288,9 @@ def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = Non
       params_axis: ``None`` (one map) or 0 (``env_params`` and ``tables`` batched over B).
       emit: ``StepRecord -> pytree`` kept for every step, or ``None``.
       chunk: C >= 1, the most steps one compiled program runs.
+      marks: step counts t (0 < t < T) after which the metrics are also taken: ``metrics``
+        then holds ``NAME@t`` beside each ``NAME`` (the chunks end at each mark, so the steps
+        and their keys are those of the unmarked run; at most two more programs per mark).
     """
     steps = env.config.max_steps if steps is None else int(steps)
     if steps < 1:
@@ -294,7 +298,12 @@ def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = Non
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     chunk = min(int(chunk), steps)
-    full, rest = divmod(steps, chunk)
+    bounds = sorted({int(m) for m in marks if 0 < int(m) < steps}) + [steps]
+    lengths, begin = [], 0
+    for end in bounds:  # each segment between marks, in chunks of at most C steps
+        full, rest = divmod(end - begin, chunk)
+        lengths += [chunk] * full + ([rest] if rest else [])
+        begin = end
 
     @jax.jit
     def start_of(env_params, keys):
@@ -315,7 +324,7 @@ def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = Non
 
         return run_chunk
 
-    programs = {length: chunk_program(length) for length in {chunk, rest} if length}
+    programs = {length: chunk_program(length) for length in set(lengths)}
 
     @jax.jit
     def metrics_of(final_env, env_params):
@@ -324,8 +333,7 @@ def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = Non
     def run(params, env_params, tables, keys):
         carry, run_key = start_of(env_params, keys)
         done_step = jnp.full((keys.shape[0],), steps, jnp.int32)  # T = "not done yet"
-        pieces = []
-        lengths = [chunk] * full + ([rest] if rest else [])
+        pieces, at_marks = [], {}
         first = 0
         for length in lengths:
             carry, done_step, emitted = programs[length](params, env_params, tables, carry, run_key,
@@ -333,11 +341,13 @@ def make_evaluation(env: Environment, policy: Policy, steps: Optional[int] = Non
             if emit is not None:
                 pieces.append(emitted)
             first += length
+            if first in bounds[:-1]:
+                at_marks.update({f"{k}@{first}": v for k, v in metrics_of(carry.env, env_params).items()})
         emitted = None
         if emit is not None:
             emitted = pieces[0] if len(pieces) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=0), *pieces)
-        return metrics_of(carry.env, env_params), done_step, emitted
+        return {**metrics_of(carry.env, env_params), **at_marks}, done_step, emitted
 
     run.chunk = chunk  # C actually used (min(chunk, T))
-    run.programs = programs  # {length: jitted chunk}: at most two, for the chunk and the remainder
+    run.programs = programs  # {length: jitted chunk}: without marks at most two, the chunk and the remainder
     return run

@@ -37,7 +37,10 @@ INVALID_KEY = 63
 """Candidate key of a move into an obstacle or off the map (above every valid key, <= 43)."""
 
 TIEBREAKS = ("path", "rotation")
-"""Values of the static ``tiebreak`` argument (see :func:`candidate_keys`); the first is the default."""
+"""The tie-break rules of the static ``tiebreak`` argument (see :func:`candidate_keys`); the first
+is the default. :data:`GUIDED` is also accepted: ``"path"``'s order on a table of non-unit costs."""
+
+GUIDED = "guided"
 
 # Candidate key = class * 5 + rank (rank: the tie-break within the class, see candidate_keys).
 # Goal classes: 0 closer, 1 stay, 2 farther. Idle: staying is class 0 (key STAY_RANK); a move is
@@ -133,7 +136,9 @@ def candidate_keys(params: EnvParams, state: EnvState, tiebreak: str = "path") -
 
     Args:
       params: map constants with ``distances [G, H, W]``; state: env state of one environment.
-      tiebreak: ``"path"`` or ``"rotation"`` (static).
+      tiebreak: ``"path"``, ``"rotation"`` or ``"guided"`` (static): ``"guided"`` orders an
+        agent's candidates by the distances themselves, for tables of non-unit costs (a guidance
+        graph, :mod:`experts.guidance`), and equals ``"path"`` on unit costs.
     Returns:
       ``[N, 5]`` int32: ``[i, a]`` the key of action ``a`` for agent ``i``, or
       :data:`INVALID_KEY` for a move into an obstacle or off the map.
@@ -156,8 +161,8 @@ def candidates(params: EnvParams, state: EnvState, tiebreak: str = "path") -> tu
 
 
 def _check_tiebreak(tiebreak: str) -> str:
-    if tiebreak not in TIEBREAKS:
-        raise ValueError(f"unknown PIBT tiebreak {tiebreak!r} (one of {', '.join(TIEBREAKS)})")
+    if tiebreak not in TIEBREAKS + (GUIDED,):
+        raise ValueError(f"unknown PIBT tiebreak {tiebreak!r} (one of {', '.join(TIEBREAKS + (GUIDED,))})")
     return tiebreak
 
 
@@ -205,12 +210,35 @@ def _candidate_keys(params: EnvParams, state: EnvState, occupant: jax.Array, tie
     idle_class = jnp.where(actions == NOOP, 0, 1 + 4 * someones_goal + 2 * task_cell + occupied)
     has_goal = (state.goals >= 0)[None]
     key_class = jnp.where(has_goal, goal_class, idle_class)
+    if tiebreak == GUIDED:
+        keys = jnp.where(has_goal, _guided_keys(dist, valid, rank, actions), key_class * _CLASS_STRIDE + rank)
+        return jnp.where(valid, keys, INVALID_KEY).astype(jnp.int32).T
     if tiebreak == "path":
         # The closer moves in action order, as env.paths.shortest_path_action breaks its ties
         # (staying is never in the closer class, so rank STAY_RANK keeps meaning "stay").
         rank = jnp.where(has_goal & (goal_class == 0), actions - 1, rank)
     keys = jnp.where(valid, key_class * _CLASS_STRIDE + rank, INVALID_KEY).astype(jnp.int32)
     return keys.T  # [N, 5]
+
+
+_GUIDED_DIST_CAP = 2**26  # distances above it (unreachable) rank equal: 8 * cap fits an int32
+
+
+def _guided_keys(dist: jax.Array, valid: jax.Array, rank: jax.Array, actions: jax.Array) -> jax.Array:
+    """``[5, N]`` keys of agents with a goal under ``tiebreak="guided"``: the candidates ordered
+    by the distance of the cell they lead to (any non-negative integer costs), ties broken as
+    under ``"path"`` (closer moves by action index; staying before a move of equal or greater
+    distance; the others by rotation rank). Key = position in that order * 5 + the action's
+    code (``a - 1``, :data:`STAY_RANK` for staying), so :func:`_actions_of` reads the action
+    without the rotation. On unit costs the order is ``"path"``'s exactly."""
+    here = dist[:1]
+    dist = jnp.minimum(dist, _GUIDED_DIST_CAP)
+    stay = actions == NOOP
+    sub = jnp.where(stay, 0, jnp.where(dist < jnp.minimum(here, _GUIDED_DIST_CAP), actions - 1, 1 + rank))
+    order_key = jnp.where(valid, dist * 8 + sub, jnp.iinfo(jnp.int32).max)  # [5, N]
+    position = jnp.sum(order_key[None, :, :] < order_key[:, None, :], axis=1)  # [5, N]: candidates before it
+    code = jnp.where(stay, STAY_RANK, actions - 1)
+    return position * _CLASS_STRIDE + code
 
 
 def plan(params: EnvParams, state: EnvState, expert_state: PIBTState,
@@ -293,6 +321,8 @@ def _actions_of(last: jax.Array, state: EnvState, tiebreak: str) -> jax.Array:
     moves = (rank + offset) % 4 + 1
     if tiebreak == "path":  # key < _CLASS_STRIDE: class 0, the closer class for an agent with a goal
         moves = jnp.where((last < _CLASS_STRIDE) & (state.goals >= 0), rank + 1, moves)
+    if tiebreak == GUIDED:  # an agent with a goal: the key's code is the action (see _guided_keys)
+        moves = jnp.where(state.goals >= 0, rank + 1, moves)
     actions = jnp.where(rank == STAY_RANK, NOOP, moves)
     return jnp.where(last == _FAILED, NOOP, actions).astype(jnp.int32)
 

@@ -68,6 +68,36 @@ class PIBTSwapPolicy:
         return actions, state, {}
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class GuidedPIBTPolicy:
+    """PIBT on a guidance graph (:mod:`experts.guidance`): the candidates of an agent with a goal
+    are ranked by the cheapest guided cost to it (``tiebreak="guided"``); priorities, tie-breaks
+    and the search are PIBT's, so the joint action is conflict-free as PIBT's.
+
+    ``distances [G, H, W]`` int32 is the guided cost table of the env's goal cells
+    (:func:`experts.guidance.guided_distances` of ``env.params.goal_cells``); it is a constant of
+    the compiled program (one map per program: ``params_axis`` must be None).
+    """
+
+    num_agents: int
+    distances: object  # np.ndarray [G, H, W] int32
+    observation_fov: Optional[int] = None
+
+    def init(self, keys: jax.Array) -> pibt.PIBTState:
+        """Tie-breaks of B fresh episodes from ``keys [B]`` (PIBT's)."""
+        return jax.vmap(pibt.init, in_axes=(0, None))(keys, self.num_agents)
+
+    def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
+            params_axis: Optional[int] = None):
+        """One guided PIBT plan per environment: ``(actions [B, N], state, {})``."""
+        if params_axis is not None:
+            raise ValueError("GuidedPIBTPolicy plans on one map (its guidance table): params_axis must be None")
+        guided = env_params.replace(distances=jnp.asarray(self.distances))
+        plan = lambda s, e: pibt.plan(guided, s, e, tiebreak=pibt.GUIDED)
+        actions, state = jax.vmap(plan)(env_states, state)
+        return actions, state, {}
+
+
 @dataclasses.dataclass(frozen=True)
 class RandomPolicy:
     """Uniform over the five actions (a floor); stateless."""

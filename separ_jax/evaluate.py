@@ -63,13 +63,33 @@ class Instances:
         return Environment(grid_map, env_config)
 
 
+def half_marks(steps: int) -> tuple[int, ...]:
+    """The mark of :func:`env.rollout.make_evaluation` that splits a T-step episode in halves."""
+    return (steps // 2,) if steps >= 2 else ()
+
+
+def split_halves(metrics: dict, steps: int) -> dict:
+    """``metrics`` (``[B]`` per name, from an evaluation with :func:`half_marks`) without its
+    ``NAME@t`` entries, plus ``throughput_first_half`` / ``throughput_second_half`` ``[B]``: goals
+    reached per step over steps ``[0, T//2)`` and ``[T//2, T)`` (so a planner that freezes
+    part-way shows it; the whole-episode ``throughput`` is the env's own)."""
+    out = {k: v for k, v in metrics.items() if "@" not in k}
+    if steps >= 2:
+        half = steps // 2
+        first = np.asarray(metrics[f"goals_reached@{half}"], np.float64)
+        out["throughput_first_half"] = first / half
+        out["throughput_second_half"] = (np.asarray(metrics["goals_reached"], np.float64) - first) / (steps - half)
+    return out
+
+
 def _timed(run, params, env_params, tables, keys, steps: int) -> dict:
-    """Episode means of ``run``'s metrics and ``ms_per_step`` (wall clock after a compiling run)."""
+    """Episode means of ``run``'s metrics (with :func:`split_halves`) and ``ms_per_step`` (wall
+    clock after a compiling run)."""
     jax.block_until_ready(run(params, env_params, tables, keys)[0])
     t0 = time.perf_counter()
     metrics = jax.device_get(run(params, env_params, tables, keys)[0])
     seconds = time.perf_counter() - t0
-    out = {k: float(np.mean(v)) for k, v in metrics.items()}
+    out = {k: float(np.mean(v)) for k, v in split_halves(metrics, steps).items()}
     out["ms_per_step"] = 1000.0 * seconds / steps
     return out
 
@@ -87,9 +107,12 @@ def compare_with_expert(config: TrainConfig, params, instances: Instances = Inst
     tables = make_observation_tables(env)
     keys = jax.random.split(jax.random.PRNGKey(instances.seed), instances.episodes)
     modes = {"greedy": "greedy", **({"sampled": "sample"} if sampled else {})}
-    report = {name: _timed(make_evaluation(env, separ_policy(config, env, mode)), params, env.params, tables, keys, steps)
+    marks = half_marks(steps)
+    report = {name: _timed(make_evaluation(env, separ_policy(config, env, mode), marks=marks), params, env.params,
+                           tables, keys, steps)
               for name, mode in modes.items()}
-    report["expert"] = _timed(make_evaluation(env, make_policy("pibt", env)), None, env.params, None, keys, steps)
+    report["expert"] = _timed(make_evaluation(env, make_policy("pibt", env), marks=marks), None, env.params, None,
+                              keys, steps)
     expert_tp = report["expert"]["throughput"]
     report["fraction_of_expert"] = report["greedy"]["throughput"] / expert_tp if expert_tp > 0 else 0.0
     report["instances"] = {"map": env.grid_map.name, "agents": env.num_agents, "steps": steps,

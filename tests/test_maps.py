@@ -54,7 +54,7 @@ def test_pogema_string_round_trip(grid):
 
 
 @settings(max_examples=40, deadline=None)
-@given(grid=obstacle_grids(), blocked=st.sampled_from("@OTW"), free=st.sampled_from(".GS"))
+@given(grid=obstacle_grids(), blocked=st.sampled_from("@OTW"), free=st.sampled_from(".GSE"))
 def test_movingai_round_trip(tmp_path_factory, grid, blocked, free):
     path = tmp_path_factory.mktemp("mai") / "g.map"
     write_movingai(path, grid, blocked, free)

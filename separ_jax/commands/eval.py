@@ -58,6 +58,9 @@ def register(subparsers) -> None:
                       seed_help="PRNG seed of starts, goals and orders")
     p.add_argument("--episodes", type=int, default=1, metavar="B",
                    help=ranged_help("episodes run in parallel; agents x episodes <= 2^20", *RANGES["episodes"], 1))
+    p.add_argument("--guidance", metavar="FILE.npz",
+                   help="--policy pibt_guidance_graph: its guidance graph (python -m experts.guidance; "
+                        "default: crisscross lanes)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.set_defaults(run=run)
 
@@ -73,9 +76,15 @@ def check_args(args: argparse.Namespace) -> None:
         from experts.registry import check_task
 
         try:
-            check_task(args.policy, args.task)
+            spec = check_task(args.policy, args.task)
         except InputError as e:
             raise InputError(f"--policy {e}") from None
+        if getattr(args, "guidance", None) and "guidance" not in spec.budgets:
+            raise InputError(f"--guidance: planner {args.policy} reads no guidance graph (pibt_guidance_graph does)")
+    elif getattr(args, "guidance", None):
+        from env.errors import InputError
+
+        raise InputError("--guidance: needs --policy pibt_guidance_graph")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint:
         return _run_checkpoint(args)
     policy = args.policy or "expert"
-    report = evaluate_baseline(policy, args.map, env_config_from_args(args), args.seed, args.episodes)
+    options = {"guidance": args.guidance} if args.guidance else {}
+    report = evaluate_baseline(policy, args.map, env_config_from_args(args), args.seed, args.episodes, options)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -93,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
         f"task            {report['task']}, {report['agents']} agents, {report['steps']} steps, "
         f"{report['episodes']} episode(s), collision {report['collision']}, seed {report['seed']}",
         f"throughput      {report['throughput']:.4f} goals/step",
+        *([f"halves          {report['throughput_first_half']:.4f} / {report['throughput_second_half']:.4f} goals/step "
+           f"(first / second half of the episode)"] if "throughput_first_half" in report else []),
         f"deliveries      {report['deliveries_per_step']:.4f} per step",
         f"collisions      {report['collisions']:g} per episode",
     ]
@@ -109,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int = 0, episodes: int = 1) -> dict:
+def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int = 0, episodes: int = 1,
+                      options: dict | None = None) -> dict:
     """Rolls out planner ``policy`` (a name of :mod:`experts.registry`) and returns the report
     (see the module docstring).
 
@@ -117,6 +130,7 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
       policy: a registered planner (or ``expert``). map_spec: a map spec (``env.map_specs.load_map``).
       config: the :class:`env.types.EnvConfig` of the episodes (agents N, steps T, task, ...).
       seed: PRNG seed of the instances. episodes: B episodes run in parallel.
+      options: the planner's options over its registry budgets (e.g. ``guidance``).
     Raises:
       InputError: bad map, a task the map cannot host or the planner does not support.
     """
@@ -133,7 +147,9 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     agents, steps, task = config.num_agents, config.max_steps, config.task
     grid_map = load_map(map_spec)
     env = Environment(grid_map, config)
-    evaluation = make_evaluation(env, make_policy(policy, env), steps)
+    from separ_jax.evaluate import half_marks, split_halves
+
+    evaluation = make_evaluation(env, make_policy(policy, env, **(options or {})), steps, marks=half_marks(steps))
     run = lambda params, keys: evaluation(None, params, None, keys)[:2]  # (metrics, done_step)
     keys = jax.random.split(jax.random.key(seed), episodes)
     t0 = time.perf_counter()
@@ -142,7 +158,7 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
     t0 = time.perf_counter()
     metrics, done_step = jax.block_until_ready(run(env.params, keys))
     seconds = time.perf_counter() - t0
-    metrics = jax.device_get(metrics)
+    metrics = split_halves(jax.device_get(metrics), steps)
     steps_done = np.asarray(done_step, np.float64)  # mapf may end early
     report = {
         "policy": policy, "map": grid_map.name, "height": grid_map.height, "width": grid_map.width,
@@ -153,6 +169,8 @@ def evaluate_baseline(policy: str, map_spec: str, config: EnvConfig, seed: int =
         "collisions": float(np.mean(metrics["collisions"])),
         "blocked_per_agent_step": float(np.mean(np.asarray(metrics["collisions"]) / (steps_done * agents))),
         "ms_per_step": 1000.0 * seconds / (steps * episodes),
+        **({"throughput_first_half": float(np.mean(metrics["throughput_first_half"])),
+            "throughput_second_half": float(np.mean(metrics["throughput_second_half"]))} if steps >= 2 else {}),
         "compile_s": compile_s,
     }
     if task == "mapf":
