@@ -41,13 +41,13 @@ from env.types import ACTION_DELTAS, EnvParams, EnvState
 from experts import lacam, pibt, swap
 
 
-def _inputs(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState):
+def _inputs(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState, tiebreak: str = "path"):
     """``(prob, keys [1, N, 5], cand [1, N, 5], here [1, N], occupant [1, H*W], order [1, N], W)``:
     the swap search's inputs for one environment; keys, here, occupant and order are plain PIBT's
     own search inputs (:func:`experts.pibt._search_inputs`), so its fallback plan reuses them."""
     if params.distances is None:
         raise ValueError("pibt_swap needs the distance tables: build the Environment with distances=True")
-    (keys, here, occupant, order), w = pibt._search_inputs(params, state, expert_state, "path")
+    (keys, here, occupant, order), w = pibt._search_inputs(params, state, expert_state, tiebreak)
     g, h, _ = params.distances.shape
     deltas = jnp.asarray(ACTION_DELTAS)  # [5, 2]
     rows = jnp.clip(state.positions[:, None, 0] + deltas[None, :, 0], 0, h - 1)
@@ -89,20 +89,22 @@ def next_cells(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState)
     return _search(*_inputs(params, state, expert_state)[:-1])
 
 
-def plan(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState) -> tuple[jax.Array, pibt.PIBTState]:
+def plan(params: EnvParams, state: EnvState, expert_state: pibt.PIBTState,
+         tiebreak: str = "path") -> tuple[jax.Array, pibt.PIBTState]:
     """One step of PIBT with swap: a conflict-free joint action for one environment.
 
     Args:
       params: the env's :class:`EnvParams` (needs ``distances``); state: :class:`EnvState` of one
         environment; expert_state: :class:`experts.pibt.PIBTState` (the tie-breaks, from
-        :func:`experts.pibt.init`).
+        :func:`experts.pibt.init`); tiebreak: ``"path"``, or :data:`experts.pibt.GUIDED` for a
+        table of non-unit costs (a guidance graph; the swap rules only compare costs).
     Returns:
       ``(actions [N] int32 in the env encoding, expert_state)`` (unchanged, as :func:`experts.pibt.plan`).
     """
-    prob, keys, cand, here, occupant, order, w = _inputs(params, state, expert_state)
+    prob, keys, cand, here, occupant, order, w = _inputs(params, state, expert_state, tiebreak)
     nxt, ok = _search(prob, keys, cand, here, occupant, order)
     hit = (cand[0] == nxt[:, None]) & (keys[0] != pibt.INVALID_KEY)  # [N, 5]; staying is action 0
     actions = jnp.argmax(hit, axis=1).astype(jnp.int32)
     last, _ = pibt._search(keys, here, occupant, order, jnp.int32(w))  # plain PIBT, same inputs
-    fallback = pibt._actions_of(last[0], state, "path")
+    fallback = pibt._actions_of(last[0], state, tiebreak)
     return jnp.where(ok, actions, fallback), expert_state

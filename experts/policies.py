@@ -82,6 +82,7 @@ class GuidedPIBTPolicy:
     num_agents: int
     distances: object  # np.ndarray [G, H, W] int32
     observation_fov: Optional[int] = None
+    swap: bool = False  # PIBT with swap (experts.pibt_swap) on the guided costs
 
     def init(self, keys: jax.Array) -> pibt.PIBTState:
         """Tie-breaks of B fresh episodes from ``keys [B]`` (PIBT's)."""
@@ -93,7 +94,8 @@ class GuidedPIBTPolicy:
         if params_axis is not None:
             raise ValueError("GuidedPIBTPolicy plans on one map (its guidance table): params_axis must be None")
         guided = env_params.replace(distances=jnp.asarray(self.distances))
-        plan = lambda s, e: pibt.plan(guided, s, e, tiebreak=pibt.GUIDED)
+        planner = pibt_swap.plan if self.swap else pibt.plan
+        plan = lambda s, e: planner(guided, s, e, tiebreak=pibt.GUIDED)
         actions, state = jax.vmap(plan)(env_states, state)
         return actions, state, {}
 

@@ -164,9 +164,9 @@ def _pibt_swap(env):
     return PIBTSwapPolicy(env.num_agents)
 
 
-def _pibt_guidance_graph(env, guidance: str | None = None, along: int = 1, against: int = 3):
-    """PIBT on a guidance graph: the weights in file ``guidance`` (:func:`experts.guidance.load`),
-    else the crisscross design with costs ``along`` / ``against``."""
+def _pibt_guidance_graph(env, guidance: str | None = None, along: int = 1, against: int = 3, swap: bool = False):
+    """PIBT (with ``swap``, PIBT with swap) on a guidance graph: the weights in file ``guidance``
+    (:func:`experts.guidance.load`), else the crisscross design with costs ``along`` / ``against``."""
     import numpy as np
 
     from experts import guidance as graphs
@@ -174,7 +174,7 @@ def _pibt_guidance_graph(env, guidance: str | None = None, along: int = 1, again
 
     weights = graphs.load(guidance, env.grid_map) if guidance else graphs.crisscross(env.grid_map, along, against)
     table = graphs.guided_distances(env.grid_map.obstacles, np.asarray(env.params.goal_cells), weights)
-    return GuidedPIBTPolicy(env.num_agents, table)
+    return GuidedPIBTPolicy(env.num_agents, table, swap=swap)
 
 
 def _random(env):
@@ -218,5 +218,5 @@ register(PlannerSpec("lacam", _lacam, tasks=("mapf", "lmapf"), teacher=True,
 register(PlannerSpec("pibt_swap", _pibt_swap, teacher=True,
                      summary="PIBT with lacam3's swap operation (experts/pibt_swap.py)"))
 register(PlannerSpec("pibt_guidance_graph", _pibt_guidance_graph, teacher=True, needs_distances=False,
-                     budgets={"guidance": None, "along": 1, "against": 3},
+                     budgets={"guidance": None, "along": 1, "against": 3, "swap": False},
                      summary="PIBT on a guidance graph (experts/guidance.py; --guidance FILE, default crisscross lanes)"))

@@ -24,7 +24,7 @@ from env.maps import make_map
 from env.observation import make_observation_tables
 from env.rollout import make_evaluation
 from env.types import ACTION_DELTAS, EnvConfig
-from experts import guidance, pibt
+from experts import guidance, pibt, pibt_swap
 from experts.policies import GuidedPIBTPolicy
 from experts.registry import make_policy, make_teacher
 from test_pibt import _hypothesis_envs, assert_conflict_free, planner_params, random_state
@@ -93,22 +93,28 @@ def _plans():
         plain, _ = pibt.plan(params, state, expert)
         unit, _ = pibt.plan(params, state, expert, tiebreak=pibt.GUIDED)
         guided, _ = pibt.plan(crisscross, state, expert, tiebreak=pibt.GUIDED)
-        return plain, unit, guided
+        swap_plain, _ = pibt_swap.plan(params, state, expert)
+        swap_unit, _ = pibt_swap.plan(params, state, expert, tiebreak=pibt.GUIDED)
+        swap_guided, _ = pibt_swap.plan(crisscross, state, expert, tiebreak=pibt.GUIDED)
+        return plain, unit, guided, swap_plain, swap_unit, swap_guided
 
     return jax.jit(plans)
 
 
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), which=st.integers(0, 5), n=st.sampled_from([1, 6, 17]))
-def test_guided_pibt_is_plain_pibt_on_unit_costs_and_conflict_free_on_lanes(seed, which, n):
+def test_guided_pibt_and_pibt_swap_are_the_plain_ones_on_unit_costs_and_conflict_free_on_lanes(seed, which, n):
     env, task = _hypothesis_envs()[which]
     params, crisscross = _guided_tables()[which]
     rng = np.random.default_rng(seed)
     state = random_state(env, rng, n, task)
     expert = pibt.init(jax.random.key(seed % 1000), n)
-    plain, unit, guided = (np.asarray(a) for a in _plans()(params, crisscross, state, expert))
+    plain, unit, guided, swap_plain, swap_unit, swap_guided = (
+        np.asarray(a) for a in _plans()(params, crisscross, state, expert))
     np.testing.assert_array_equal(unit, plain)
+    np.testing.assert_array_equal(swap_unit, swap_plain)
     assert_conflict_free(env.grid_map.obstacles, np.asarray(state.positions), guided)
+    assert_conflict_free(env.grid_map.obstacles, np.asarray(state.positions), swap_guided)
 
 
 def test_guided_candidates_are_ordered_by_the_tables_costs():
