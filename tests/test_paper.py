@@ -322,3 +322,22 @@ def test_cli_writes_json_markdown_png(capsys, tmp_path, policy_file):
     assert "| warehouse_tiny |" in (out / "ood.md").read_text()
     if plotting.missing() is None:
         assert (out / "ood.png").stat().st_size > 0 and result["files"]["png"] == "ood.png"
+
+
+def test_lmapf_rows_halves_and_published_rows(shared_maps, capsys, tmp_path, policy_file):
+    from benchmarks.paper import lmapf
+
+    status = cli.main(["lmapf", "--maps", "warehouse_small", "--agents", "8", "--steps", "6", "--episodes", "1",
+                       "--checkpoint", f"mine={policy_file}", "--out", str(tmp_path), "--json"])
+    result = json.loads(capsys.readouterr().out)
+    assert status == 0 and result["settings"]["sweep"] == []  # --maps given: no sweep
+    names = [r["policy"] for r in result["rows"]]
+    assert names == ["pibt", "pibt_swap", "pibt_guidance_graph", "pibt_guidance_graph_searched", "mine"]
+    for r in result["rows"]:
+        assert r["throughput_first_half"] * 3 + r["throughput_second_half"] * 3 == pytest.approx(r["throughput"] * 6)
+    published = {(p["map"], p["method"]): p["value"] for p in result["published"]}
+    assert published[("warehouse_small", "PIBT+static guidance")] == 9.91 and len(result["published"]) == 17
+    assert (tmp_path / "lmapf.md").read_text().count("| warehouse_small | 8 |") == 1
+    assert cli.main(["lmapf", "--maps", "warehouse_tiny"]) == 2
+    assert "not one of the small lmapf maps" in capsys.readouterr().err
+    assert lmapf.plot(result, str(tmp_path / "p.png")) in (None, plotting.missing())

@@ -16,6 +16,9 @@
 * ``pogema`` (:mod:`.pogema`): POGEMA mazes one-shot (success, SoC) and lifelong (throughput),
   POGEMA's warehouse lifelong, PIBT (LaCAM one-shot) and SePar, with the published results.
   Fig. mapf_results and the appendix's full POGEMA figure.
+* ``lmapf`` (:mod:`.lmapf`): lifelong MAPF at 600 agents on the League of Robot Runners small
+  maps, PIBT, PIBT with swap, guided PIBT and the shipped SePar policy beside SILLM's published
+  rows (not the paper's; the field's high-density yardstick).
 
 Each writes ``NAME.json`` (the result object: ``experiment``, ``settings``, the policies,
 ``rows``, ``anchors``, ``paper``, ``machine``, ``wall_s``; each module's ``run`` documents its
@@ -34,4 +37,4 @@ experiment, a count out of range, a checkpoint that does not load, a map that do
 is one line ``paper: error: ...`` on stderr and exit status 2.
 """
 
-EXPERIMENTS = ("throughput", "runtime", "ood", "pogema")
+EXPERIMENTS = ("throughput", "runtime", "ood", "pogema", "lmapf")

@@ -24,9 +24,9 @@ class _Parser(argparse.ArgumentParser):
 
 def experiment_module(name: str):
     """The module of experiment ``name`` (``add_arguments``, ``execute``, ``markdown``, ``plot``)."""
-    from benchmarks.paper import ood, pogema, runtime, throughput
+    from benchmarks.paper import lmapf, ood, pogema, runtime, throughput
 
-    return {"throughput": throughput, "runtime": runtime, "ood": ood, "pogema": pogema}[name]
+    return {"throughput": throughput, "runtime": runtime, "ood": ood, "pogema": pogema, "lmapf": lmapf}[name]
 
 
 def build_parser() -> argparse.ArgumentParser:
