@@ -244,7 +244,7 @@ def _frames(env_or_params, states, cell, trail_length, fov, viewer):
     return frames
 
 
-def _atomic_save(path: str, save) -> str:
+def atomic_save(path: str, save) -> str:
     """Writes via ``save(file_object)`` to a temporary file beside ``path``, then renames it
     over ``path`` (``os.replace``), so a reader never sees a half-written image and an error
     leaves any earlier file in place."""
@@ -292,7 +292,7 @@ def save_png(
     positions = np.stack([np.asarray(s.positions) for s in states])  # [T, N, 2]
     lo = 0 if trail_length is None else max(0, len(states) - 1 - trail_length)
     frame = render_frame(env_or_params, states[-1], cell=cell, trail=positions[lo:-1], fov=fov, viewer=viewer)
-    return _atomic_save(path, lambda f: frame.save(f, format="PNG"))
+    return atomic_save(path, lambda f: frame.save(f, format="PNG"))
 
 
 def save_gif(
@@ -337,7 +337,7 @@ def save_gif(
         out.append(canvas.quantize(colors=64, method=0))
     frames = out
     duration = max(20, int(round(1000.0 / fps)))
-    return _atomic_save(
+    return atomic_save(
         path,
         lambda f: frames[0].save(f, format="GIF", save_all=True, append_images=frames[1:], duration=duration, loop=0, disposal=1),
     )

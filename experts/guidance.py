@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import io
 import json
 import os
 import sys
@@ -110,14 +109,12 @@ def obstacle_hash(obstacles: np.ndarray) -> str:
 def save(path: str, grid_map, weights: np.ndarray, record: dict | None = None) -> None:
     """Writes ``weights`` for ``grid_map`` to ``path`` (``.npz``, atomically), with ``record`` (a
     JSON-able description of how they were made) beside them."""
-    from separ_jax.checkpoint import atomic_write_bytes
+    from env.render import atomic_save
 
     check_weights(weights, grid_map.obstacles, path)
-    buffer = io.BytesIO()
-    np.savez(buffer, format=np.array(FORMAT), weights=np.asarray(weights, np.int32),
-             shape=np.array(grid_map.obstacles.shape), obstacles=np.array(obstacle_hash(grid_map.obstacles)),
-             record=np.array(json.dumps(record or {}, sort_keys=True)))
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_save(path, lambda f: np.savez(
+        f, format=np.array(FORMAT), weights=np.asarray(weights, np.int32), shape=np.array(grid_map.obstacles.shape),
+        obstacles=np.array(obstacle_hash(grid_map.obstacles)), record=np.array(json.dumps(record or {}, sort_keys=True))))
 
 
 def read_record(path: str) -> dict:

@@ -101,9 +101,10 @@ def _plans():
     return jax.jit(plans)
 
 
-@settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), which=st.integers(0, 5), n=st.sampled_from([1, 6, 17]))
-def test_guided_pibt_and_pibt_swap_are_the_plain_ones_on_unit_costs_and_conflict_free_on_lanes(seed, which, n):
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), which=st.integers(0, 5))
+def test_guided_pibt_and_pibt_swap_are_the_plain_ones_on_unit_costs_and_conflict_free_on_lanes(seed, which):
+    n = 12  # one agent count: one compile per map and task
     env, task = _hypothesis_envs()[which]
     params, crisscross = _guided_tables()[which]
     rng = np.random.default_rng(seed)

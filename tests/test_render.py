@@ -107,10 +107,10 @@ def test_atomic_write_keeps_the_old_file(tmp_path):
         raise RuntimeError("disk full")
 
     with pytest.raises(RuntimeError):
-        render._atomic_save(str(path), broken)
+        render.atomic_save(str(path), broken)
     assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["keep.png"]
     with pytest.raises(InputError, match="does not exist"):
-        render._atomic_save(str(tmp_path / "no" / "x.png"), lambda f: None)
+        render.atomic_save(str(tmp_path / "no" / "x.png"), lambda f: None)
 
 
 def test_missing_pillow_is_one_clear_error(env, monkeypatch):
