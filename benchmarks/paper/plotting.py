@@ -145,7 +145,8 @@ def bar_plot(path: str, groups: Sequence[str], bars: dict[str, Sequence[Optional
         return reason
     if not groups or not bars:
         return "nothing to plot"
-    fig = _figure(max(4.5, 1.6 * len(groups) + 2), 3.6)
+    outside = len(bars) > 6  # many series: the legend beside the axes, not over the bars
+    fig = _figure(max(4.5, 1.6 * len(groups) + 2) + (3.2 if outside else 0), 3.6)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / len(bars)
     for k, (label, values) in enumerate(bars.items()):
@@ -161,7 +162,10 @@ def bar_plot(path: str, groups: Sequence[str], bars: dict[str, Sequence[Optional
     ax.set_ylabel(ylabel, fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(True, axis="y", linewidth=0.3, alpha=0.5)
-    ax.legend(fontsize=7, frameon=False)
+    if outside:
+        ax.legend(fontsize=7, frameon=False, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    else:
+        ax.legend(fontsize=7, frameon=False)
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     _save(fig, path)
