@@ -71,6 +71,11 @@ def init(key: jax.Array, num_agents: int) -> PIBTState:
     return PIBTState(tiebreak=jax.random.permutation(key, num_agents).astype(jnp.int32))
 
 
+def init_batch(keys: jax.Array, num_agents: int) -> PIBTState:
+    """:func:`init` of B episodes: tie-breaks ``[B, N]`` from ``keys [B]``."""
+    return jax.vmap(init, in_axes=(0, None))(keys, num_agents)
+
+
 def tiebreak_bits(num_agents: int) -> int:
     """Bits of the tie-break in the packed priority key: ``ceil(log2 N)`` (0 for one agent)."""
     return max(int(num_agents - 1).bit_length(), 0)

@@ -36,7 +36,7 @@ class PIBTPolicy:
 
     def init(self, keys: jax.Array) -> pibt.PIBTState:
         """Tie-breaks of B fresh episodes from ``keys [B]``."""
-        return jax.vmap(pibt.init, in_axes=(0, None))(keys, self.num_agents)
+        return pibt.init_batch(keys, self.num_agents)
 
     def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
             params_axis: Optional[int] = None):
@@ -59,7 +59,7 @@ class PIBTSwapPolicy:
 
     def init(self, keys: jax.Array) -> pibt.PIBTState:
         """Tie-breaks of B fresh episodes from ``keys [B]`` (PIBT's)."""
-        return jax.vmap(pibt.init, in_axes=(0, None))(keys, self.num_agents)
+        return pibt.init_batch(keys, self.num_agents)
 
     def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
             params_axis: Optional[int] = None):
@@ -86,7 +86,7 @@ class GuidedPIBTPolicy:
 
     def init(self, keys: jax.Array) -> pibt.PIBTState:
         """Tie-breaks of B fresh episodes from ``keys [B]`` (PIBT's)."""
-        return jax.vmap(pibt.init, in_axes=(0, None))(keys, self.num_agents)
+        return pibt.init_batch(keys, self.num_agents)
 
     def act(self, params, env_params, env_states: EnvState, obs, state: pibt.PIBTState, keys: jax.Array,
             params_axis: Optional[int] = None):
@@ -176,7 +176,7 @@ class LaCAMPolicy:
         b, n, t = keys.shape[0], self.num_agents, self.config.max_length
         return LaCAMPlanState(paths=jnp.zeros((b, t + 1, n, 2), jnp.int32), start=jnp.full((b,), -1, jnp.int32),
                               length=jnp.zeros((b,), jnp.int32), status=jnp.zeros((b,), jnp.int32),
-                              expert=jax.vmap(pibt.init, in_axes=(0, None))(keys, n),
+                              expert=pibt.init_batch(keys, n),
                               goals=jnp.full((b, n), -1, jnp.int32))
 
     def with_plans(self, state: LaCAMPlanState, result: lacam.LaCAMResult, time: jax.Array,

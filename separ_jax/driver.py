@@ -59,7 +59,7 @@ import numpy as np
 from env import mazegen
 from env.errors import InputError
 from separ_jax import checkpoint, multihost, policy_io
-from separ_jax.config import TrainConfig, flatten, from_dict, to_toml
+from separ_jax.config import TrainConfig, flatten, to_toml
 from separ_jax.progress import MetricsWriter, Progress, read_metrics
 
 MARKER = ".separ-run"

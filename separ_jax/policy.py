@@ -99,7 +99,7 @@ class SeparPolicy:
     def init(self, keys: jax.Array) -> SeparState:
         """State of B fresh episodes from ``keys [B]`` (the keys draw PIBT's tie-breaks)."""
         b, n = keys.shape[0], self.num_agents
-        return SeparState(expert=jax.vmap(pibt.init, in_axes=(0, None))(keys, n),
+        return SeparState(expert=pibt.init_batch(keys, n),
                           carry=self.model.initial_carry(b, n), reset=jnp.ones((b, n), bool))
 
     def act(self, params, env_params, env_states: EnvState, obs: jax.Array, state: SeparState, keys: jax.Array,

@@ -24,8 +24,7 @@ so the chunk compiles once; the chunk first restarts both streams on it
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp

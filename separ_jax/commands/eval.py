@@ -71,8 +71,9 @@ def check_args(args: argparse.Namespace) -> None:
     check_env_args(args)
     check_count("--episodes", args.episodes, *RANGES["episodes"])
     check_agent_slots(args.agents, args.episodes, "--episodes")
+    from env.errors import InputError
+
     if getattr(args, "policy", None):
-        from env.errors import InputError
         from experts.registry import check_task
 
         try:
@@ -82,8 +83,6 @@ def check_args(args: argparse.Namespace) -> None:
         if getattr(args, "guidance", None) and "guidance" not in spec.budgets:
             raise InputError(f"--guidance: planner {args.policy} reads no guidance graph (pibt_guidance_graph does)")
     elif getattr(args, "guidance", None):
-        from env.errors import InputError
-
         raise InputError("--guidance: needs --policy pibt_guidance_graph")
 
 
